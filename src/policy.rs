@@ -35,3 +35,36 @@ pub struct Decision {
 pub trait Policy {
     fn act(&mut self, frame: &image::RgbImage, instruction: &str) -> crate::Result<Decision>;
 }
+
+/// No engine decodes more than this per frame: the longest codec answer (text) is 12 tokens.
+pub const MAX_NEW_TOKENS_CAP: usize = 12;
+
+/// The per-frame token budget: the codec's answer length unless `requested`, never above
+/// [`MAX_NEW_TOKENS_CAP`].
+pub fn max_new_tokens(codec_len: usize, requested: Option<usize>) -> crate::Result<usize> {
+    let n = requested.unwrap_or(codec_len);
+    if n == 0 || n > MAX_NEW_TOKENS_CAP {
+        return Err(crate::Error::Invalid(format!(
+            "max new tokens {n} must be 1..={MAX_NEW_TOKENS_CAP} (the codec's answer is {codec_len})"
+        )));
+    }
+    Ok(n)
+}
+
+/// Errors unless a prompt of `positions` plus `max_new` generated tokens fits `n_ctx`.
+pub fn ensure_fits_context(positions: usize, max_new: usize, n_ctx: usize) -> crate::Result<()> {
+    if positions + max_new > n_ctx {
+        return Err(crate::Error::Invalid(format!(
+            "context too small: the prompt takes {positions} positions (image included) + \
+             {max_new} new tokens = {} > n_ctx {n_ctx}; raise n_ctx",
+            positions + max_new
+        )));
+    }
+    Ok(())
+}
+
+/// The frame a policy lays out before its first real one, to check its context budget: any
+/// frame gives the canonical 1x1 grid, so its positions are those of every frame.
+pub fn probe_frame(size: u32) -> image::RgbImage {
+    image::RgbImage::from_pixel(size, size, image::Rgb([128, 128, 128]))
+}

@@ -44,7 +44,11 @@ pub fn greedy(logits: &Tensor) -> Result<u32> {
 /// Greedy among `allowed` ids only (ties to the lowest id); `None` when `allowed` is empty
 /// or names no id of the vocabulary.
 pub fn greedy_among(logits: &Tensor, allowed: &[u32]) -> Result<Option<u32>> {
-    let v = logits.to_vec1::<f32>()?;
+    Ok(argmax_among(&logits.to_vec1::<f32>()?, allowed))
+}
+
+/// [`greedy_among`] on a logits row: the selection rule every engine's constrained decoding uses.
+pub fn argmax_among(v: &[f32], allowed: &[u32]) -> Option<u32> {
     let mut best: Option<u32> = None;
     for &id in allowed {
         let Some(&x) = v.get(id as usize) else {
@@ -55,7 +59,7 @@ pub fn greedy_among(logits: &Tensor, allowed: &[u32]) -> Result<Option<u32>> {
             _ => best = Some(id),
         }
     }
-    Ok(best)
+    best
 }
 
 /// Prefill the prompt (with image features merged into its `<image>` slots), then decode

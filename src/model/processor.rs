@@ -96,14 +96,7 @@ impl Processor {
     /// The chat prompt for one user turn (image first, then the instruction) with the
     /// generation prompt, and `<image>` expanded for `grid`.
     pub fn prompt(&self, instruction: &str, grid: &TileGrid) -> Result<String> {
-        let rendered = render_chat(&self.chat_template, instruction)?;
-        if rendered.matches(IMAGE_TOKEN).count() != 1 {
-            return Err(Error::Invalid(format!(
-                "the chat template rendered {} {IMAGE_TOKEN} markers for one image",
-                rendered.matches(IMAGE_TOKEN).count()
-            )));
-        }
-        Ok(rendered.replacen(IMAGE_TOKEN, &self.image_block(grid), 1))
+        chat_prompt(&self.chat_template, instruction, &self.image_block(grid))
     }
 
     /// HF `_prompt_split_image`; equal to mtmd's idefics3 token layout (the last row's "\n"
@@ -170,6 +163,19 @@ fn load_chat_template(dir: &Path) -> Result<String> {
         path: dir.display().to_string(),
         msg: "no chat template (chat_template.json or tokenizer_config.json chat_template)".into(),
     })
+}
+
+/// The one-turn chat prompt with the image's place filled by `image`: the expanded image block
+/// for candle, mtmd's media marker for llama.cpp (which expands it the same way).
+pub fn chat_prompt(template: &str, instruction: &str, image: &str) -> Result<String> {
+    let rendered = render_chat(template, instruction)?;
+    let n = rendered.matches(IMAGE_TOKEN).count();
+    if n != 1 {
+        return Err(Error::Invalid(format!(
+            "the chat template rendered {n} {IMAGE_TOKEN} markers for one image"
+        )));
+    }
+    Ok(rendered.replacen(IMAGE_TOKEN, image, 1))
 }
 
 /// Render the checkpoint's Jinja chat template, as `apply_chat_template` does, for

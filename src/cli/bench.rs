@@ -1,0 +1,266 @@
+//! `litevla bench`: end-to-end latency of any policy (GGUF pair or candle checkpoint), with
+//! peers measured in the same run.
+
+use crate::runtime::bench::{
+    histogram_svg, measure, transformers_peer, MtmdCliPeer, PeerWork, Report, RunInfo,
+};
+use crate::runtime::{open_policy, EngineOptions, PolicySpec};
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Text `.gguf` (llama.cpp engine) or a checkpoint folder / Hub id (candle reference).
+    #[arg(long)]
+    pub model: String,
+    /// mmproj GGUF (default: the sibling mmproj-<model file name>).
+    #[arg(long)]
+    pub mmproj: Option<PathBuf>,
+    /// PEFT adapter folder on a candle base checkpoint.
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
+    /// Action contract the policy must use (default: the model's own).
+    #[arg(long)]
+    pub contract: Option<PathBuf>,
+    /// Folder of PNG/JPEG frames, used in name order, cycled (default: one rendered frame of
+    /// the synthetic world, written to a temp file so decoding it is measured too).
+    #[arg(long)]
+    pub frames: Option<PathBuf>,
+    #[arg(long, default_value_t = 300)]
+    pub runs: usize,
+    #[arg(long, default_value_t = 10)]
+    pub warmup: usize,
+    /// CPU threads (llama.cpp, mtmd, candle and the peers); default: all cores.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Text layers on the GPU (-1: all).
+    #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
+    pub n_gpu_layers: i32,
+    /// Keep the mmproj on the CPU.
+    #[arg(long)]
+    pub mmproj_cpu: bool,
+    #[arg(long, default_value_t = 512)]
+    pub n_ctx: u32,
+    /// Default: the codec's answer length (at most 12).
+    #[arg(long)]
+    pub max_new_tokens: Option<usize>,
+    /// Disable llama.cpp weight repacking (default: only when ggml was built with AMX).
+    #[arg(long)]
+    pub no_repack: bool,
+    /// Encode both image chunks even when they are the same pixels (stock llama.cpp's work).
+    #[arg(long)]
+    pub no_tile_reuse: bool,
+    #[arg(long, default_value = "drive to the red cube")]
+    pub instruction: String,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write an SVG histogram of the end-to-end latencies here.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Also measure the peers (stock llama-mtmd-cli, HF transformers FP32) on the first frame.
+    #[arg(long)]
+    pub peers: bool,
+    /// Runs per peer (each is a fresh process).
+    #[arg(long, default_value_t = 3)]
+    pub peer_runs: usize,
+    /// Stock llama-mtmd-cli binary (skipped with a note when absent).
+    #[arg(long)]
+    pub llama_mtmd_cli: Option<PathBuf>,
+    /// Python with torch + transformers, for scripts/bench_transformers.py.
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Candle checkpoint the transformers peer runs (default: the manifest's source, else --model).
+    #[arg(long)]
+    pub peer_checkpoint: Option<String>,
+}
+
+/// Frames in `dir`, by name; or one rendered synthetic frame in `tmp`.
+fn frames(dir: Option<&Path>, tmp: &Path) -> Result<Vec<PathBuf>> {
+    let Some(dir) = dir else {
+        let p = tmp.join("frame.png");
+        default_frame()?
+            .save(&p)
+            .with_context(|| format!("writing {}", p.display()))?;
+        return Ok(vec![p]);
+    };
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading frames folder {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+        })
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!("{}: no .png/.jpg frames", dir.display());
+    }
+    Ok(v)
+}
+
+/// The synthetic world's camera view of its first demonstration episode at the tile size.
+fn default_frame() -> Result<image::RgbImage> {
+    let cfg = crate::sim::SimConfig::default();
+    let spec = crate::sim::sample_episode(crate::sim::episode_seed(0, 0), &cfg)?;
+    Ok(crate::sim::Renderer::new(&spec.world, 512, &cfg.camera).render(spec.start, 0))
+}
+
+fn progress_bar(what: &'static str) -> ProgressBar {
+    ProgressBar::new(0).with_message(what).with_style(
+        ProgressStyle::with_template("{msg:>8} [{bar:40}] {pos}/{len} {elapsed} ETA {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    )
+}
+
+/// The checkpoint the GGUF was exported from, per its manifest beside it.
+fn manifest_source(text: &Path) -> Option<String> {
+    let dir = text.parent()?;
+    for e in std::fs::read_dir(dir).ok()? {
+        let p = e.ok()?.path();
+        if p.to_string_lossy().ends_with(".manifest.json") {
+            let m: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&p).ok()?).ok()?;
+            if Path::new(m["text"]["path"].as_str()?).file_name() == text.file_name() {
+                return m["source"].as_str().map(String::from);
+            }
+        }
+    }
+    None
+}
+
+fn spec(a: &BenchArgs) -> PolicySpec {
+    if let Some(t) = a.threads {
+        // candle's kernels size their rayon pool from this; set before any pool exists.
+        std::env::set_var("RAYON_NUM_THREADS", t.to_string());
+    }
+    PolicySpec {
+        model: a.model.clone(),
+        mmproj: a.mmproj.clone(),
+        adapter: a.adapter.clone(),
+        contract: a.contract.clone(),
+        engine: EngineOptions {
+            n_ctx: a.n_ctx,
+            max_new_tokens: a.max_new_tokens,
+            threads: a.threads,
+            n_gpu_layers: a.n_gpu_layers,
+            mmproj_gpu: !a.mmproj_cpu,
+            no_repack: a.no_repack.then_some(true),
+            reuse_tile_embedding: !a.no_tile_reuse,
+            ..EngineOptions::default()
+        },
+    }
+}
+
+pub fn run(a: BenchArgs) -> Result<ExitCode> {
+    let tmp = std::env::temp_dir().join(format!("litevla-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let frames = frames(a.frames.as_deref(), &tmp);
+    let result = frames.and_then(|f| bench(&a, &f));
+    let _ = std::fs::remove_dir_all(&tmp);
+    result
+}
+
+fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
+    let spec = spec(a);
+    let mut policy = open_policy(&spec).with_context(|| format!("opening {}", a.model))?;
+    let pb = progress_bar("bench");
+    let samples = measure(
+        policy.as_mut(),
+        frames,
+        &a.instruction,
+        a.warmup,
+        a.runs,
+        &pb,
+    )?;
+    pb.finish_and_clear();
+    drop(policy);
+    let gguf = spec.is_gguf();
+    let threads = spec.engine.threads();
+    let info = RunInfo {
+        model: a.model.clone(),
+        mmproj: gguf.then(|| spec.mmproj_path().display().to_string()),
+        engine: if gguf { "llama.cpp" } else { "candle" },
+        threads,
+        warmup: a.warmup,
+        instruction: a.instruction.clone(),
+        frames: frames.iter().map(|p| p.display().to_string()).collect(),
+    };
+    let mut report = Report::new(info, &samples)?;
+    if a.peers {
+        let work = PeerWork {
+            frame: &frames[0],
+            instruction: &a.instruction,
+            tokens: samples.iter().map(|s| s.tokens).max().unwrap_or(1),
+            threads,
+            runs: a.peer_runs.max(1),
+        };
+        add_peers(a, &spec, &work, &mut report);
+    }
+    print!("{}", report.table());
+    if let Some(p) = &a.json {
+        let json = serde_json::to_string_pretty(&report).expect("report serializes");
+        crate::fsutil::write_atomic(p, json.as_bytes())?;
+    }
+    if let Some(p) = &a.plot {
+        let title = format!("{} end-to-end latency", a.model);
+        crate::fsutil::write_atomic(p, histogram_svg(&report.runs_ms, &title).as_bytes())?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut Report) {
+    let pb = progress_bar("peers");
+    pb.set_length(2);
+    let tokens = work.tokens;
+    let cli = "llama-mtmd-cli";
+    match (&a.llama_mtmd_cli, spec.is_gguf()) {
+        (Some(bin), true) if bin.is_file() => {
+            let mmproj = spec.mmproj_path();
+            let peer = MtmdCliPeer {
+                binary: bin,
+                text: Path::new(&a.model),
+                mmproj: &mmproj,
+                n_ctx: a.n_ctx,
+                no_repack: spec.engine.no_repack(),
+            };
+            let note = format!(
+                "stock CLI, {tokens} tokens, its own encode + prompt eval + eval figures, load excluded"
+            );
+            match peer.run(work) {
+                Ok(ms) => report.add_peer(cli, ms, note),
+                Err(e) => report.add_peer(cli, vec![], format!("failed: {e}")),
+            }
+        }
+        (_, false) => report.add_peer(cli, vec![], "needs a GGUF --model".into()),
+        _ => report.add_peer(cli, vec![], "no --llama-mtmd-cli binary".into()),
+    }
+    pb.inc(1);
+    let checkpoint = a.peer_checkpoint.clone().or_else(|| {
+        if spec.is_gguf() {
+            manifest_source(Path::new(&a.model))
+        } else {
+            Some(a.model.clone())
+        }
+    });
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/bench_transformers.py");
+    let hf = "transformers-fp32";
+    match (&a.python, checkpoint) {
+        (Some(py), Some(ck)) => {
+            let note = format!(
+                "HF transformers FP32 on {ck}: image decode + processor + generate of {tokens} tokens"
+            );
+            match transformers_peer(py, &script, &ck, work) {
+                Ok(ms) => report.add_peer(hf, ms, note),
+                Err(e) => report.add_peer(hf, vec![], format!("failed: {e}")),
+            }
+        }
+        (None, _) => report.add_peer(hf, vec![], "no --python".into()),
+        (_, None) => report.add_peer(hf, vec![], "no checkpoint: pass --peer-checkpoint".into()),
+    }
+    pb.finish_and_clear();
+}

@@ -1,0 +1,452 @@
+//! `litevla bench`: end-to-end latency of any [`Policy`], frame file to action, with the
+//! paper's table (runs, mean, std, min, max, Hz) plus percentiles, per-stage medians, and peers
+//! measured in the same run.
+
+use crate::policy::{Policy, Timings};
+use crate::{Error, Result};
+use indicatif::ProgressBar;
+use serde::Serialize;
+use std::fmt::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+/// One measured frame.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// Image decode from disk through the parsed action.
+    pub total: Duration,
+    pub image_load: Duration,
+    pub timings: Timings,
+    pub tokens: usize,
+    pub refused: bool,
+}
+
+/// The paper's Table II columns plus percentiles, in milliseconds.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Summary {
+    pub runs: usize,
+    pub mean_ms: f64,
+    pub std_ms: f64,
+    pub min_ms: f64,
+    pub max_ms: f64,
+    pub hz: f64,
+    pub p50_ms: f64,
+    pub p95_ms: f64,
+    pub p99_ms: f64,
+}
+
+/// Nearest-rank percentile of sorted values.
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+impl Summary {
+    /// Population std (the spread of these runs, not an estimate of another sample's).
+    pub fn of(ms: &[f64]) -> Result<Self> {
+        if ms.is_empty() {
+            return Err(Error::Invalid("no runs to summarize".into()));
+        }
+        let n = ms.len() as f64;
+        let mean = ms.iter().sum::<f64>() / n;
+        let var = ms.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        let mut s = ms.to_vec();
+        s.sort_by(f64::total_cmp);
+        Ok(Self {
+            runs: ms.len(),
+            mean_ms: mean,
+            std_ms: var.sqrt(),
+            min_ms: s[0],
+            max_ms: s[s.len() - 1],
+            hz: 1000.0 / mean,
+            p50_ms: percentile(&s, 50.0),
+            p95_ms: percentile(&s, 95.0),
+            p99_ms: percentile(&s, 99.0),
+        })
+    }
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
+/// Median milliseconds per stage.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StageMedians {
+    pub image_load_ms: f64,
+    pub preprocess_ms: f64,
+    pub encode_ms: f64,
+    pub prefill_ms: f64,
+    pub decode_ms: f64,
+    pub parse_ms: f64,
+}
+
+impl StageMedians {
+    fn of(samples: &[Sample]) -> Self {
+        let m =
+            |f: &dyn Fn(&Sample) -> Duration| median(samples.iter().map(|s| ms(f(s))).collect());
+        Self {
+            image_load_ms: m(&|s| s.image_load),
+            preprocess_ms: m(&|s| s.timings.preprocess),
+            encode_ms: m(&|s| s.timings.encode),
+            prefill_ms: m(&|s| s.timings.prefill),
+            decode_ms: m(&|s| s.timings.decode),
+            parse_ms: m(&|s| s.timings.parse),
+        }
+    }
+
+    /// The stage that takes longest, by median.
+    pub fn largest(&self) -> (&'static str, f64) {
+        [
+            ("image_load", self.image_load_ms),
+            ("preprocess", self.preprocess_ms),
+            ("encode", self.encode_ms),
+            ("prefill", self.prefill_ms),
+            ("decode", self.decode_ms),
+            ("parse", self.parse_ms),
+        ]
+        .into_iter()
+        .fold(("none", f64::MIN), |a, b| if b.1 > a.1 { b } else { a })
+    }
+}
+
+/// A peer measured in the same run on the same frame.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct PeerResult {
+    pub name: String,
+    /// Median milliseconds per frame (what `note` says it covers).
+    pub median_ms: Option<f64>,
+    /// ours / peer, by median.
+    pub ratio: Option<f64>,
+    pub runs_ms: Vec<f64>,
+    pub note: String,
+}
+
+/// What was measured, and how.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunInfo {
+    pub model: String,
+    pub mmproj: Option<String>,
+    pub engine: &'static str,
+    pub threads: usize,
+    pub warmup: usize,
+    pub instruction: String,
+    pub frames: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    #[serde(flatten)]
+    pub info: RunInfo,
+    pub end_to_end: Summary,
+    pub stages: StageMedians,
+    pub largest_stage: String,
+    pub tokens_mean: f64,
+    pub refused: usize,
+    pub runs_ms: Vec<f64>,
+    pub peers: Vec<PeerResult>,
+}
+
+/// `warmup` unmeasured then `runs` measured frames, cycling through `frames`, each read and
+/// decoded from disk inside the measurement.
+pub fn measure(
+    policy: &mut dyn Policy,
+    frames: &[PathBuf],
+    instruction: &str,
+    warmup: usize,
+    runs: usize,
+    progress: &ProgressBar,
+) -> Result<Vec<Sample>> {
+    if frames.is_empty() || runs == 0 {
+        return Err(Error::Invalid(
+            "bench needs at least one frame and one run".into(),
+        ));
+    }
+    progress.set_length((warmup + runs) as u64);
+    let mut out = Vec::with_capacity(runs);
+    for i in 0..warmup + runs {
+        let t0 = Instant::now();
+        let frame = crate::model::image::load_frame(&frames[i % frames.len()])?;
+        let image_load = t0.elapsed();
+        let d = policy.act(&frame, instruction)?;
+        let total = t0.elapsed();
+        if i >= warmup {
+            out.push(Sample {
+                total,
+                image_load,
+                timings: d.timings,
+                tokens: d.tokens.len(),
+                refused: d.refused.is_some(),
+            });
+        }
+        progress.inc(1);
+    }
+    Ok(out)
+}
+
+impl Report {
+    pub fn new(info: RunInfo, samples: &[Sample]) -> Result<Self> {
+        let runs_ms: Vec<f64> = samples.iter().map(|s| ms(s.total)).collect();
+        let stages = StageMedians::of(samples);
+        Ok(Self {
+            info,
+            end_to_end: Summary::of(&runs_ms)?,
+            largest_stage: stages.largest().0.to_string(),
+            stages,
+            tokens_mean: samples.iter().map(|s| s.tokens as f64).sum::<f64>()
+                / samples.len() as f64,
+            refused: samples.iter().filter(|s| s.refused).count(),
+            runs_ms,
+            peers: Vec::new(),
+        })
+    }
+
+    /// Adds a peer, with ours / peer by median.
+    pub fn add_peer(&mut self, name: &str, runs_ms: Vec<f64>, note: String) {
+        let med = (!runs_ms.is_empty()).then(|| median(runs_ms.clone()));
+        let ours = self.end_to_end.p50_ms;
+        self.peers.push(PeerResult {
+            name: name.to_string(),
+            median_ms: med,
+            ratio: med.map(|m| ours / m),
+            runs_ms,
+            note,
+        });
+    }
+
+    /// The printed table.
+    pub fn table(&self) -> String {
+        let e = &self.end_to_end;
+        let st = &self.stages;
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "{} ({}, {} threads), end to end per frame incl. image decode:",
+            self.info.model, self.info.engine, self.info.threads
+        );
+        let _ = writeln!(
+            s,
+            "| runs | mean ms | std ms | min ms | max ms | Hz | p50 ms | p95 ms | p99 ms |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(
+            s,
+            "| {} | {:.1} | {:.2} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} | {:.1} |",
+            e.runs, e.mean_ms, e.std_ms, e.min_ms, e.max_ms, e.hz, e.p50_ms, e.p95_ms, e.p99_ms
+        );
+        let _ = writeln!(
+            s,
+            "stage medians (ms): image load {:.1}, preprocess {:.1}, encode {:.1}, prefill {:.1}, decode {:.1} ({:.1} tokens), parse {:.3}; largest: {}",
+            st.image_load_ms, st.preprocess_ms, st.encode_ms, st.prefill_ms, st.decode_ms, self.tokens_mean, st.parse_ms, self.largest_stage
+        );
+        if self.refused > 0 {
+            let _ = writeln!(s, "refused: {} of {} decisions", self.refused, e.runs);
+        }
+        for p in &self.peers {
+            match (p.median_ms, p.ratio) {
+                (Some(m), Some(r)) => {
+                    let _ = writeln!(
+                        s,
+                        "peer {}: median {m:.1} ms over {} runs; ours / peer = {r:.2}x ({})",
+                        p.name,
+                        p.runs_ms.len(),
+                        p.note
+                    );
+                }
+                _ => {
+                    let _ = writeln!(s, "peer {}: skipped ({})", p.name, p.note);
+                }
+            }
+        }
+        s
+    }
+}
+
+/// A latency histogram in the style of the training loss plot.
+pub fn histogram_svg(runs_ms: &[f64], title: &str) -> String {
+    let (w, h, m) = (640.0, 320.0, 40.0);
+    let lo = runs_ms.iter().copied().fold(f64::MAX, f64::min);
+    let hi = runs_ms.iter().copied().fold(f64::MIN, f64::max);
+    let bins = 30usize;
+    let width = ((hi - lo) / bins as f64).max(1e-6);
+    let mut counts = vec![0usize; bins];
+    for &x in runs_ms {
+        counts[(((x - lo) / width) as usize).min(bins - 1)] += 1;
+    }
+    let top = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
+    let bw = (w - 2.0 * m) / bins as f64;
+    let mut bars = String::new();
+    for (i, &c) in counts.iter().enumerate() {
+        let bh = (h - 2.0 * m) * c as f64 / top;
+        let _ = write!(
+            bars,
+            r##"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{bh:.1}" fill="#1f77b4"/>"##,
+            m + i as f64 * bw,
+            h - m - bh,
+            (bw - 1.0).max(0.5)
+        );
+    }
+    format!(
+        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}"><rect width="100%" height="100%" fill="white"/><text x="{m}" y="20" font-size="14">{} ({} runs, max count {top})</text>{bars}<line x1="{m}" y1="{b}" x2="{r}" y2="{b}" stroke="black"/><text x="{m}" y="{t}" font-size="12">{lo:.1} ms</text><text x="{r}" y="{t}" font-size="12" text-anchor="end">{hi:.1} ms</text></svg>"##,
+        title.replace('&', "&amp;").replace('<', "&lt;"),
+        runs_ms.len(),
+        b = h - m,
+        r = w - m,
+        t = h - m + 16.0,
+    )
+}
+
+/// The work every peer repeats: the same frame file, instruction, answer length and threads.
+pub struct PeerWork<'a> {
+    pub frame: &'a Path,
+    pub instruction: &'a str,
+    pub tokens: usize,
+    pub threads: usize,
+    pub runs: usize,
+}
+
+/// Runs `cmd` and returns its stdout + stderr, or an error with the log's tail.
+fn run_logged(mut cmd: Command, what: &Path) -> Result<String> {
+    let out = cmd.output().map_err(|e| Error::io(what, e))?;
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    if !out.status.success() {
+        let lines: Vec<&str> = log.lines().collect();
+        let tail = lines[lines.len().saturating_sub(8)..].join("\n");
+        return Err(Error::Invalid(format!(
+            "{} failed ({}):\n{tail}",
+            what.display(),
+            out.status
+        )));
+    }
+    Ok(log)
+}
+
+/// Stock `llama-mtmd-cli` on the same pair. Each run's figure is what the CLI itself reports
+/// for the work (image encode + prompt eval + token eval), i.e. without process start and load.
+pub struct MtmdCliPeer<'a> {
+    pub binary: &'a Path,
+    pub text: &'a Path,
+    pub mmproj: &'a Path,
+    pub n_ctx: u32,
+    pub no_repack: bool,
+}
+
+impl MtmdCliPeer<'_> {
+    pub fn run(&self, work: &PeerWork<'_>) -> Result<Vec<f64>> {
+        (0..work.runs).map(|_| self.run_once(work)).collect()
+    }
+
+    fn run_once(&self, w: &PeerWork<'_>) -> Result<f64> {
+        let mut cmd = Command::new(self.binary);
+        cmd.arg("-m")
+            .arg(self.text)
+            .arg("--mmproj")
+            .arg(self.mmproj);
+        cmd.arg("--image").arg(w.frame).arg("-p").arg(w.instruction);
+        cmd.args(["-n", &w.tokens.to_string(), "--temp", "0"]);
+        cmd.args(["-t", &w.threads.to_string(), "-c", &self.n_ctx.to_string()]);
+        // -lv 4 prints the encode timings; no warmup pass (it is not per-frame work).
+        cmd.args(["--no-warmup", "-lv", "4"]);
+        if self.no_repack {
+            cmd.arg("--no-repack");
+        }
+        let log = run_logged(cmd, self.binary)?;
+        parse_mtmd_cli_ms(&log).ok_or_else(|| {
+            Error::Invalid(format!(
+                "{}: no timing lines in its log",
+                self.binary.display()
+            ))
+        })
+    }
+}
+
+/// Sum of "mtmd batch encoding done in N ms", "prompt eval time = N ms" and "eval time = N ms".
+pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
+    let num_after = |line: &str, key: &str| -> Option<f64> {
+        let rest = &line[line.find(key)? + key.len()..];
+        rest.trim_start_matches([' ', '='])
+            .split_whitespace()
+            .next()?
+            .parse()
+            .ok()
+    };
+    let mut encode = 0.0;
+    let (mut prompt, mut eval) = (None, None);
+    for line in log.lines() {
+        if let Some(v) = num_after(line, "mtmd batch encoding done in") {
+            encode += v;
+        } else if let Some(v) = num_after(line, "prompt eval time") {
+            prompt = Some(v);
+        } else if let Some(v) = num_after(line, " eval time") {
+            eval = Some(v);
+        }
+    }
+    Some(encode + prompt? + eval?)
+}
+
+/// HF transformers FP32 on a candle checkpoint via scripts/bench_transformers.py.
+pub fn transformers_peer(
+    python: &Path,
+    script: &Path,
+    checkpoint: &str,
+    w: &PeerWork<'_>,
+) -> Result<Vec<f64>> {
+    let mut cmd = Command::new(python);
+    cmd.arg(script)
+        .args(["--model", checkpoint, "--instruction", w.instruction])
+        .arg("--image")
+        .arg(w.frame)
+        .args(["--max-new-tokens", &w.tokens.to_string()])
+        .args(["--threads", &w.threads.to_string()])
+        .args(["--runs", &w.runs.to_string()]);
+    let log = run_logged(cmd, script)?;
+    // The script prints one JSON line last; torch may log before it.
+    let last = log.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
+    let v: serde_json::Value = serde_json::from_str(last)
+        .map_err(|e| Error::Invalid(format!("{}: no JSON result line: {e}", script.display())))?;
+    v["runs_ms"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+        .ok_or_else(|| Error::Invalid(format!("{}: no runs_ms in its output", script.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summary_matches_hand_computation() {
+        let s = Summary::of(&[1.0, 2.0, 3.0, 4.0]).unwrap();
+        assert_eq!(s.mean_ms, 2.5);
+        assert!((s.std_ms - 1.25f64.sqrt()).abs() < 1e-12);
+        assert_eq!(
+            (s.min_ms, s.max_ms, s.p50_ms, s.p95_ms),
+            (1.0, 4.0, 2.0, 4.0)
+        );
+        assert_eq!(s.hz, 400.0);
+        assert!(Summary::of(&[]).is_err());
+    }
+
+    #[test]
+    fn mtmd_cli_timings_are_summed() {
+        let log = "mtmd batch encoding done in 1733 ms\nmtmd batch encoding done in 1572 ms\n\
+            llama_perf_context_print: prompt eval time =     312.50 ms /   150 tokens\n\
+            llama_perf_context_print:        eval time =      26.00 ms /     2 runs\n";
+        assert_eq!(parse_mtmd_cli_ms(log), Some(1733.0 + 1572.0 + 312.5 + 26.0));
+        assert_eq!(parse_mtmd_cli_ms("nothing"), None);
+    }
+}

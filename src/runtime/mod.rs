@@ -1,0 +1,170 @@
+//! Running a policy: the llama.cpp engine, the one loader every command uses, and the latency
+//! benchmark. See docs/runtime.md.
+
+pub mod bench;
+pub mod llama;
+
+pub use llama::{LayoutChunk, LlamaPolicy};
+
+use crate::action::contract::CONTRACT_FILE;
+use crate::action::ActionContract;
+use crate::model::lora::LoraAdapter;
+use crate::model::policy::CandlePolicy;
+use crate::model::LoadedModel;
+use crate::policy::Policy;
+use crate::{Error, Result};
+use std::path::{Path, PathBuf};
+
+/// Fine-tuning writes the contract it trained with beside the adapter under this name.
+pub const ADAPTER_CONTRACT_FILE: &str = "contract.json";
+
+/// How an engine runs. Everything but `n_ctx` and `max_new_tokens` applies to llama.cpp only.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EngineOptions {
+    /// Positions per frame: image + prompt + answer (the paper's 512).
+    pub n_ctx: u32,
+    /// Default: the codec's answer length; at most [`crate::policy::MAX_NEW_TOKENS_CAP`].
+    pub max_new_tokens: Option<usize>,
+    /// CPU threads for llama.cpp and mtmd; default: all cores.
+    pub threads: Option<usize>,
+    /// Text layers offloaded to the GPU (`-1`: all); ignored by CPU builds.
+    pub n_gpu_layers: i32,
+    /// Run the mmproj (vision encoder) on the GPU when there is one.
+    pub mmproj_gpu: bool,
+    /// Disable llama.cpp's CPU weight repacking (`use_extra_bufts = false`). Default: when the
+    /// linked ggml has AMX kernels, whose repacked Q4_K path crashes (llama.cpp issue 20824).
+    pub no_repack: Option<bool>,
+    /// F32 KV cache and no flash attention: llama.cpp computes as candle does (for parity tests);
+    /// the default F16 cache is what stock llama.cpp runs.
+    pub f32_kv_cache: bool,
+    /// With a 1x1 tile grid, encode the frame once and feed the embedding to both image chunks
+    /// (tile and overview are the same pixels). Off only to prove the outputs identical.
+    pub reuse_tile_embedding: bool,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        Self {
+            n_ctx: 512,
+            max_new_tokens: None,
+            threads: None,
+            n_gpu_layers: -1,
+            mmproj_gpu: true,
+            no_repack: None,
+            f32_kv_cache: false,
+            reuse_tile_embedding: true,
+        }
+    }
+}
+
+impl EngineOptions {
+    pub fn threads(&self) -> usize {
+        self.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        })
+    }
+
+    pub fn no_repack(&self) -> bool {
+        self.no_repack.unwrap_or_else(llama::ggml_has_amx)
+    }
+}
+
+/// What to run: a GGUF pair (llama.cpp) or a candle checkpoint (optionally with an adapter).
+#[derive(Debug, Clone, Default)]
+pub struct PolicySpec {
+    /// A text `.gguf` file, or a checkpoint folder / Hub repo id.
+    pub model: String,
+    /// Default: the sibling `mmproj-<stem>.gguf`.
+    pub mmproj: Option<PathBuf>,
+    /// A PEFT adapter folder applied to a candle base checkpoint.
+    pub adapter: Option<PathBuf>,
+    /// The action contract the policy must use. Default: `action_contract.json` in the
+    /// checkpoint or `contract.json` beside the adapter (candle), the GGUF's own metadata
+    /// (llama.cpp). Given for a GGUF, the GGUF's contract must equal it.
+    pub contract: Option<PathBuf>,
+    pub engine: EngineOptions,
+}
+
+impl PolicySpec {
+    pub fn is_gguf(&self) -> bool {
+        Path::new(&self.model)
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("gguf"))
+    }
+
+    /// The mmproj the GGUF branch loads.
+    pub fn mmproj_path(&self) -> PathBuf {
+        self.mmproj.clone().unwrap_or_else(|| {
+            let text = Path::new(&self.model);
+            let name = text.file_name().unwrap_or_default().to_string_lossy();
+            text.with_file_name(format!("mmproj-{name}"))
+        })
+    }
+}
+
+/// The one loader: a `.gguf` model opens the llama.cpp engine, anything else the candle
+/// reference. Both check the action contract and the context budget before the first frame.
+pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
+    let expected = spec
+        .contract
+        .as_deref()
+        .map(ActionContract::load)
+        .transpose()?;
+    if spec.is_gguf() {
+        if let Some(a) = &spec.adapter {
+            return Err(Error::Invalid(format!(
+                "adapter {}: a GGUF is already merged; pass the candle base checkpoint as --model",
+                a.display()
+            )));
+        }
+        let policy = LlamaPolicy::open(
+            Path::new(&spec.model),
+            &spec.mmproj_path(),
+            expected.as_ref(),
+            &spec.engine,
+        )?;
+        return Ok(Box::new(policy));
+    }
+    let mut lm = LoadedModel::load(&spec.model, &candle_core::Device::Cpu)?;
+    if let Some(dir) = &spec.adapter {
+        LoraAdapter::load(&mut lm.model, dir)?;
+    }
+    let contract = match expected {
+        Some(c) => c,
+        None => default_contract(&lm.files.dir, spec.adapter.as_deref(), &spec.model)?,
+    };
+    let policy = CandlePolicy::new(lm, &contract)?
+        .with_limits(spec.engine.n_ctx as usize, spec.engine.max_new_tokens)?;
+    Ok(Box::new(policy))
+}
+
+/// The checkpoint's and the adapter's contract files; when both exist they must agree.
+fn default_contract(
+    checkpoint: &Path,
+    adapter: Option<&Path>,
+    model: &str,
+) -> Result<ActionContract> {
+    let found: Vec<PathBuf> = [
+        Some(checkpoint.join(CONTRACT_FILE)),
+        adapter.map(|a| a.join(ADAPTER_CONTRACT_FILE)),
+    ]
+    .into_iter()
+    .flatten()
+    .filter(|p| p.is_file())
+    .collect();
+    let mut loaded = found
+        .iter()
+        .map(|p| ActionContract::load(p).map(|c| (p, c)))
+        .collect::<Result<Vec<_>>>()?;
+    if let [(_, a), (p, b)] = loaded.as_slice() {
+        a.ensure_same(b, &p.display().to_string())?;
+    }
+    loaded.pop().map(|(_, c)| c).ok_or_else(|| {
+        Error::Contract(format!(
+            "no action contract for {model}: pass --contract FILE, or put {CONTRACT_FILE} in the \
+             checkpoint (or {ADAPTER_CONTRACT_FILE} beside the adapter)"
+        ))
+    })
+}

@@ -1,0 +1,344 @@
+//! Both engines behind `open_policy` pass the same Policy tests on the tiny scaffold: the same
+//! actions on the F32 export, contract refusal, context refusal; the llama.cpp engine lays out
+//! prompts as candle does and its one-encode image path equals the full encode; `litevla bench`
+//! writes its report.
+
+use indicatif::ProgressBar;
+use litevla::action::{ActionContract, CodecKind, CodecRequest, Interval};
+use litevla::export::{export, ExportOptions, Quant};
+use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
+use litevla::model::LoadedModel;
+use litevla::runtime::{open_policy, EngineOptions, LayoutChunk, LlamaPolicy, PolicySpec};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+struct Fixture {
+    _tmp: tempfile::TempDir,
+    checkpoint: PathBuf,
+    /// Contract files and F32 exports carrying them, per codec.
+    bins: (PathBuf, PathBuf),
+    text: (PathBuf, PathBuf),
+    /// An F32 export without an action contract.
+    bare: PathBuf,
+}
+
+fn contract(lm: &LoadedModel, kind: CodecKind) -> ActionContract {
+    let req = CodecRequest {
+        kind,
+        ..CodecRequest::default()
+    };
+    let limits = [Interval::new(-0.5, 0.5), Interval::new(-1.5, 1.5)];
+    let q = [Interval::new(0.0, 0.5), Interval::new(-1.2, 1.2)];
+    ActionContract::build(lm.processor.tokenizer(), &req, limits, Some(q)).unwrap()
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let checkpoint = tmp.path().join("tiny");
+        let hidden = ProgressBar::hidden();
+        write_scaffold(
+            Preset::Tiny,
+            &checkpoint,
+            3,
+            WeightDtype::F32,
+            &hidden,
+            false,
+        )
+        .unwrap();
+        let lm =
+            LoadedModel::load(checkpoint.to_str().unwrap(), &candle_core::Device::Cpu).unwrap();
+        let exp = |name: &str, contract: Option<PathBuf>| {
+            let opts = ExportOptions {
+                model: checkpoint.clone(),
+                out_dir: tmp.path().join("export"),
+                name: Some(name.into()),
+                quant: Quant::F32,
+                mmproj_quant: None,
+                overrides: vec![],
+                contract,
+                threads: 2,
+            };
+            export(&opts, &hidden).unwrap().text
+        };
+        let per_codec = |kind: CodecKind, name: &str| {
+            let path = tmp.path().join(format!("{name}.json"));
+            contract(&lm, kind).save(&path).unwrap();
+            let gguf = exp(name, Some(path.clone()));
+            (path, gguf)
+        };
+        let bins = per_codec(CodecKind::Bins, "bins");
+        let text = per_codec(CodecKind::Text, "text");
+        let bare = exp("bare", None);
+        Fixture {
+            _tmp: tmp,
+            checkpoint,
+            bins,
+            text,
+            bare,
+        }
+    })
+}
+
+/// llama.cpp computing as candle does (F32 KV cache, no flash attention), 2 threads.
+fn exact() -> EngineOptions {
+    EngineOptions {
+        threads: Some(2),
+        f32_kv_cache: true,
+        ..EngineOptions::default()
+    }
+}
+
+fn spec(model: &Path, contract: Option<&Path>, engine: EngineOptions) -> PolicySpec {
+    PolicySpec {
+        model: model.to_string_lossy().into_owned(),
+        contract: contract.map(Path::to_path_buf),
+        engine,
+        ..PolicySpec::default()
+    }
+}
+
+fn frames() -> Vec<image::RgbImage> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/model");
+    ["frame_square.png", "frame_wide.png"]
+        .iter()
+        .map(|f| litevla::model::image::load_frame(&dir.join(f)).unwrap())
+        .collect()
+}
+
+const INSTRUCTIONS: [&str; 2] = ["drive to the red cube", "stop"];
+
+#[test]
+fn both_engines_give_the_same_actions_on_the_f32_export() {
+    let f = fixture();
+    for (contract, gguf) in [&f.bins, &f.text] {
+        let mut candle = open_policy(&spec(&f.checkpoint, Some(contract), exact())).unwrap();
+        // The GGUF's own contract (no --contract): it is the one the file was exported with.
+        let mut llama = open_policy(&spec(gguf, None, exact())).unwrap();
+        for frame in &frames() {
+            for instruction in INSTRUCTIONS {
+                let c = candle.act(frame, instruction).unwrap();
+                let l = llama.act(frame, instruction).unwrap();
+                assert_eq!(c.refused, None, "{}", gguf.display());
+                assert_eq!(l.tokens, c.tokens, "{} {instruction:?}", gguf.display());
+                assert_eq!(l.action, c.action);
+                assert_eq!(l.refused, None);
+                assert!(l.timings.encode > std::time::Duration::ZERO);
+                assert!(l.timings.decode > std::time::Duration::ZERO);
+            }
+        }
+    }
+}
+
+#[test]
+fn llama_lays_out_the_prompt_as_candle_and_one_encode_equals_two() {
+    let f = fixture();
+    let lm = LoadedModel::load(f.checkpoint.to_str().unwrap(), &candle_core::Device::Cpu).unwrap();
+    let (_, gguf) = &f.bins;
+    let mmproj = spec(gguf, None, exact()).mmproj_path();
+    let mut reuse = LlamaPolicy::open(gguf, &mmproj, None, &exact()).unwrap();
+    let full_opts = EngineOptions {
+        reuse_tile_embedding: false,
+        ..exact()
+    };
+    let mut full = LlamaPolicy::open(gguf, &mmproj, None, &full_opts).unwrap();
+    for frame in &frames() {
+        for instruction in INSTRUCTIONS {
+            let enc = lm.processor.encode(frame, instruction).unwrap();
+            let layout = reuse.layout(frame, instruction).unwrap();
+            let mut ids = Vec::new();
+            let mut positions = 0;
+            for chunk in &layout {
+                match chunk {
+                    LayoutChunk::Text(t) => {
+                        ids.extend(t);
+                        positions += t.len();
+                    }
+                    LayoutChunk::Image {
+                        tokens,
+                        positions: p,
+                    } => {
+                        ids.extend(std::iter::repeat_n(lm.config.image_token_id, *tokens));
+                        positions += p;
+                    }
+                }
+            }
+            assert_eq!(ids, enc.input_ids, "mtmd layout == candle processor");
+            assert_eq!(positions, enc.input_ids.len());
+            let images = layout
+                .iter()
+                .filter(|c| matches!(c, LayoutChunk::Image { .. }))
+                .count();
+            assert_eq!(images, 2, "1x1 grid: tile + overview");
+            // Bit-identical: the reused embedding is the very buffer a second encode writes.
+            let a = reuse.prompt_logits(frame, instruction).unwrap();
+            let b = full.prompt_logits(frame, instruction).unwrap();
+            assert_eq!(a, b, "one encode fed twice == two encodes");
+        }
+    }
+}
+
+#[test]
+fn both_engines_refuse_a_contract_that_differs() {
+    let f = fixture();
+    let (bins_contract, bins_gguf) = &f.bins;
+    let (text_contract, _) = &f.text;
+    let err = open_policy(&spec(bins_gguf, Some(text_contract), exact()))
+        .err()
+        .expect("llama refuses")
+        .to_string();
+    assert!(err.contains("differs") && err.contains("codec"), "{err}");
+    let err = open_policy(&spec(&f.bare, Some(bins_contract), exact()))
+        .err()
+        .expect("no contract in the GGUF")
+        .to_string();
+    assert!(err.contains("litevla.contract.json"), "{err}");
+
+    // Candle: the checkpoint's action_contract.json against the adapter's contract.json.
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = tmp.path().join("ck");
+    write_scaffold(
+        Preset::Tiny,
+        &ck,
+        3,
+        WeightDtype::F32,
+        &ProgressBar::hidden(),
+        false,
+    )
+    .unwrap();
+    std::fs::copy(bins_contract, ck.join("action_contract.json")).unwrap();
+    let adapter = tmp.path().join("adapter");
+    let mut lm = LoadedModel::load(ck.to_str().unwrap(), &candle_core::Device::Cpu).unwrap();
+    let lora = litevla::model::lora::LoraAdapter::init(
+        &mut lm.model,
+        litevla::model::lora::LoraConfig {
+            r: 4,
+            alpha: 8.0,
+            dropout: 0.0,
+            targets: Default::default(),
+            base_model: ck.display().to_string(),
+            use_rslora: false,
+        },
+        0,
+    )
+    .unwrap();
+    lora.save(&adapter).unwrap();
+    std::fs::copy(text_contract, adapter.join("contract.json")).unwrap();
+    let candle = PolicySpec {
+        adapter: Some(adapter.clone()),
+        ..spec(&ck, None, exact())
+    };
+    let err = open_policy(&candle)
+        .err()
+        .expect("candle refuses")
+        .to_string();
+    assert!(err.contains("differs") && err.contains("codec"), "{err}");
+    // Agreeing files open, and so does the checkpoint alone.
+    std::fs::copy(bins_contract, adapter.join("contract.json")).unwrap();
+    open_policy(&candle).unwrap();
+    open_policy(&spec(&ck, None, exact())).unwrap();
+}
+
+#[test]
+fn both_engines_refuse_a_context_too_small() {
+    let f = fixture();
+    let (contract, gguf) = &f.text;
+    for model in [gguf, &f.checkpoint] {
+        let small = EngineOptions {
+            n_ctx: 40,
+            ..exact()
+        };
+        let err = open_policy(&spec(model, Some(contract), small))
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(
+            err.contains("context too small") && err.contains("n_ctx 40"),
+            "{err}"
+        );
+        let too_many = EngineOptions {
+            max_new_tokens: Some(13),
+            ..exact()
+        };
+        let err = open_policy(&spec(model, Some(contract), too_many))
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(err.contains("max new tokens 13"), "{err}");
+    }
+}
+
+#[test]
+fn bench_writes_the_report_for_both_engines() {
+    let f = fixture();
+    let (contract, gguf) = &f.bins;
+    let tmp = tempfile::tempdir().unwrap();
+    for (model, runs) in [(gguf.clone(), 4), (f.checkpoint.clone(), 2)] {
+        let json = tmp.path().join("report.json");
+        let svg = tmp.path().join("hist.svg");
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+            .arg("bench")
+            .arg("--model")
+            .arg(&model)
+            .arg("--contract")
+            .arg(contract)
+            .args([
+                "--runs",
+                &runs.to_string(),
+                "--warmup",
+                "1",
+                "--threads",
+                "2",
+                "--peers",
+            ])
+            .arg("--json")
+            .arg(&json)
+            .arg("--plot")
+            .arg(&svg)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            stdout.contains("| runs | mean ms | std ms | min ms | max ms | Hz |"),
+            "{stdout}"
+        );
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        let e = &r["end_to_end"];
+        assert_eq!(e["runs"], runs);
+        assert_eq!(r["runs_ms"].as_array().unwrap().len(), runs);
+        let (min, p50, max) = (
+            e["min_ms"].as_f64().unwrap(),
+            e["p50_ms"].as_f64().unwrap(),
+            e["max_ms"].as_f64().unwrap(),
+        );
+        assert!(min > 0.0 && min <= p50 && p50 <= max);
+        for k in ["mean_ms", "std_ms", "hz", "p95_ms", "p99_ms"] {
+            assert!(e[k].is_number(), "{k}");
+        }
+        for k in [
+            "image_load_ms",
+            "preprocess_ms",
+            "encode_ms",
+            "prefill_ms",
+            "decode_ms",
+            "parse_ms",
+        ] {
+            assert!(r["stages"][k].as_f64().unwrap() >= 0.0, "{k}");
+        }
+        assert_eq!(r["tokens_mean"], 3.0, "bins: 2 tokens + end");
+        // No peer binaries given: both are listed as skipped, with why.
+        let peers = r["peers"].as_array().unwrap();
+        assert_eq!(peers.len(), 2);
+        assert!(peers
+            .iter()
+            .all(|p| p["median_ms"].is_null() && p["note"].is_string()));
+        let plot = std::fs::read_to_string(&svg).unwrap();
+        assert!(plot.starts_with("<svg") && plot.matches("<rect").count() > 1);
+    }
+}
