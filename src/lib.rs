@@ -8,9 +8,11 @@ pub mod error;
 pub mod export;
 pub mod fsutil;
 pub mod model;
+pub mod plot;
 pub mod policy;
 pub mod runtime;
 pub mod sim;
 pub mod train;
+pub mod validate;
 
 pub use error::{Error, Result};

@@ -266,6 +266,15 @@ impl ActionContract {
         })
     }
 
+    /// The smallest step the codec can express per dimension, in physical units (a bin's width,
+    /// or the text codec's last decimal): the unit of "errors in bins".
+    pub fn resolution(&self) -> [f32; DIMS] {
+        match &self.codec {
+            CodecSpec::Bins(b) => std::array::from_fn(|d| b.ranges[d].span() / b.n_bins as f32),
+            CodecSpec::Text(t) => [10f32.powi(-(t.decimals as i32)); DIMS],
+        }
+    }
+
     /// Turns decoded values into a command: within the limits as is, within the clamp margin
     /// clamped, further out refused.
     pub fn apply_limits(&self, values: [f32; DIMS]) -> Result<Action, Refusal> {

@@ -42,9 +42,14 @@ pub struct SynthArgs {
     episodes: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Camera frame side in pixels: the model's tile size (512 for SmolVLM-256M, 256 for tiny).
-    #[arg(long, default_value_t = 256)]
-    size: u32,
+    /// Camera frame side in pixels: the model's tile size (512 for SmolVLM-256M, 256 for
+    /// tiny). Default: the world config's, else 256.
+    #[arg(long)]
+    size: Option<u32>,
+    /// World config (TOML, any subset of the sim's fields; see docs/dataset.md). Its
+    /// `image_size` is replaced by --size when both are given.
+    #[arg(long)]
+    world: Option<PathBuf>,
     /// Fraction of episodes held out as the validation split.
     #[arg(long, default_value_t = 0.1)]
     val_fraction: f32,
@@ -107,13 +112,17 @@ fn bar(len: Option<u64>, what: &str) -> ProgressBar {
 
 fn synth(a: SynthArgs) -> anyhow::Result<ExitCode> {
     use crate::sim::synth::{synthesize, SynthOptions};
+    let mut sim = match &a.world {
+        Some(p) => crate::sim::SimConfig::load(p)?,
+        None => crate::sim::SimConfig::default(),
+    };
+    if let Some(size) = a.size {
+        sim.image_size = size;
+    }
     let opts = SynthOptions {
         episodes: a.episodes,
         seed: a.seed,
-        sim: crate::sim::SimConfig {
-            image_size: a.size,
-            ..Default::default()
-        },
+        sim,
         writer: WriterOptions {
             split_seed: a.seed,
             val_fraction: a.val_fraction,

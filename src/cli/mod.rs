@@ -34,9 +34,9 @@ pub struct Cli {
 pub enum Command {
     /// Run one frame + instruction through the candle model; print tokens, optionally dump tensors.
     Infer(infer::InferArgs),
-    /// Look at the synthetic world and measure the expert.
-    #[command(subcommand)]
-    Sim(sim::SimCommand),
+    /// Closed-loop evaluation of policies in the synthetic world (success against latency);
+    /// `render` and `expert` look at the world itself.
+    Sim(sim::SimArgs),
     /// Write a random-init SmolVLM checkpoint in HF layout (weights, tokenizer, configs).
     Scaffold(scaffold::ScaffoldArgs),
     /// Datasets: check, stats, import.

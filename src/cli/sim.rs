@@ -11,6 +11,51 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
+/// `litevla sim --policy P ...` evaluates policies in closed loop; the subcommands look at
+/// the world and its expert.
+#[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct SimArgs {
+    #[command(subcommand)]
+    command: Option<SimCommand>,
+    #[command(flatten)]
+    eval: EvalArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A policy to evaluate: checkpoint folder, hub id or `.gguf` (mmproj beside it);
+    /// repeatable for a side-by-side table. The expert is always the upper-bound row.
+    #[arg(long)]
+    policy: Vec<String>,
+    /// Episodes per policy and latency (the same seeded worlds for all).
+    #[arg(long, default_value_t = 20)]
+    episodes: u64,
+    /// Injected decision latencies to sweep, in ms.
+    #[arg(long, value_delimiter = ',', default_value = "0,150,500,1000")]
+    latency_ms: Vec<u64>,
+    /// Also run each policy at its own measured wall time per decision.
+    #[arg(long)]
+    measured: bool,
+    /// World config (TOML); default: the one a dataset recorded (--data), else the default
+    /// world.
+    #[arg(long, conflicts_with = "data")]
+    world: Option<PathBuf>,
+    /// Evaluate in the world this synthesized dataset was made in (its world.toml).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Master seed of the episodes. The default differs from `data synth`'s, so the worlds
+    /// are not the training demonstrations.
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Report folder: sim.json, sim.md, success_vs_latency.svg.
+    #[arg(long, default_value = "reports/sim")]
+    out: PathBuf,
+    /// llama.cpp threads for GGUF policies (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
 #[derive(Debug, Subcommand)]
 pub enum SimCommand {
     /// Render one camera frame of a seeded episode (PNG), and optionally the expert's path.
@@ -56,11 +101,106 @@ pub struct ExpertArgs {
     json: Option<PathBuf>,
 }
 
-pub fn run(cmd: SimCommand) -> anyhow::Result<ExitCode> {
-    match cmd {
-        SimCommand::Render(a) => render(a),
-        SimCommand::Expert(a) => expert(a),
+pub fn run(a: SimArgs) -> anyhow::Result<ExitCode> {
+    match a.command {
+        Some(SimCommand::Render(a)) => render(a),
+        Some(SimCommand::Expert(a)) => expert(a),
+        None => eval(a.eval),
     }
+}
+
+fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
+    use crate::sim::eval::{evaluate, latency_of, markdown, sweep_svg, SweepRow};
+    let cfg = match (&a.world, &a.data) {
+        (Some(w), _) => SimConfig::load(w)?,
+        (None, Some(d)) => {
+            let ds = crate::data::Dataset::open(d)?;
+            SimConfig::of_dataset(d, ds.manifest().camera.width)?
+        }
+        (None, None) => SimConfig::default(),
+    };
+    let mut latencies: Vec<Option<u64>> = a.latency_ms.iter().map(|&ms| Some(ms)).collect();
+    if a.measured {
+        latencies.push(None);
+    }
+    if latencies.is_empty() {
+        bail!("nothing to run: give --latency-ms or --measured");
+    }
+    let mut policies: Vec<(String, Box<dyn crate::policy::Policy + Send>)> = Vec::new();
+    for p in &a.policy {
+        let spec = crate::runtime::PolicySpec {
+            model: p.clone(),
+            engine: crate::runtime::EngineOptions {
+                threads: a.threads,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let policy =
+            crate::runtime::open_policy(&spec).with_context(|| format!("loading policy {p}"))?;
+        policies.push((p.clone(), policy));
+    }
+    let runs = (policies.len() as u64 + 1) * latencies.len() as u64 * a.episodes;
+    let bar = ProgressBar::new(runs).with_style(
+        ProgressStyle::with_template("{msg} {bar:40} {pos}/{len} episodes {elapsed} (eta {eta})")
+            .expect("static template"),
+    );
+    let mut rows = Vec::new();
+    for &ms in &latencies {
+        bar.set_message(format!(
+            "expert @ {}",
+            ms.map_or("measured".into(), |m| format!("{m} ms"))
+        ));
+        let summary = evaluate(
+            &mut ExpertPolicy::new(&cfg),
+            &cfg,
+            a.seed,
+            a.episodes,
+            latency_of(ms),
+            &bar,
+        )?;
+        rows.push(SweepRow {
+            policy: "expert".into(),
+            latency_ms: ms,
+            summary,
+        });
+    }
+    for (name, policy) in policies.iter_mut() {
+        for &ms in &latencies {
+            bar.set_message(format!(
+                "{name} @ {}",
+                ms.map_or("measured".into(), |m| format!("{m} ms"))
+            ));
+            let summary = evaluate(
+                policy.as_mut(),
+                &cfg,
+                a.seed,
+                a.episodes,
+                latency_of(ms),
+                &bar,
+            )?;
+            rows.push(SweepRow {
+                policy: name.clone(),
+                latency_ms: ms,
+                summary,
+            });
+        }
+    }
+    bar.finish_and_clear();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("create {}", a.out.display()))?;
+    let md = markdown(&rows, a.episodes, a.seed);
+    crate::fsutil::write_atomic(
+        &a.out.join("sim.json"),
+        serde_json::to_string_pretty(&rows)?.as_bytes(),
+    )?;
+    crate::fsutil::write_atomic(&a.out.join("sim.md"), md.as_bytes())?;
+    crate::fsutil::write_atomic(
+        &a.out.join("success_vs_latency.svg"),
+        sweep_svg(&rows).as_bytes(),
+    )?;
+    print!("{md}");
+    println!("report: {}", a.out.display());
+    Ok(ExitCode::SUCCESS)
 }
 
 fn render(a: RenderArgs) -> anyhow::Result<ExitCode> {

@@ -118,6 +118,13 @@ impl DatasetWriter {
         })
     }
 
+    /// Adds a side file (e.g. the world config that made the frames) to the dataset folder;
+    /// like the frames it appears only when `finish` succeeds.
+    pub fn add_file(&self, name: &str, bytes: &[u8]) -> Result<()> {
+        let path = self.tmp.join(name);
+        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))
+    }
+
     /// Frames pushed so far (for progress bars).
     pub fn frames(&self) -> u64 {
         self.count

@@ -57,7 +57,8 @@ pub struct TextModel {
     embed: Tensor,
     layers: Vec<Layer>,
     norm: Tensor,
-    lm_head: Tensor,
+    /// A projection like the others, so LoRA can target `lm_head` (as PEFT can).
+    lm_head: LinearW,
     inv_freq: Vec<f32>,
     cfg: TextConfig,
 }
@@ -164,10 +165,13 @@ impl TextModel {
             .map(|i| Layer::load(tm.pp("layers").pp(i), c))
             .collect::<Result<Vec<_>>>()?;
         let lm_head = if c.tie_word_embeddings {
-            embed.clone()
+            LinearW {
+                w: embed.clone(),
+                b: None,
+                lora: None,
+            }
         } else {
-            vb.pp("lm_head")
-                .get((c.vocab_size, c.hidden_size), "weight")?
+            LinearW::load(vb.pp("lm_head"), c.hidden_size, c.vocab_size, false)?
         };
         let hd = c.head_dim();
         // transformers computes inv_freq in float32: 1 / theta ** (arange(0, hd, 2) / hd).
@@ -242,14 +246,15 @@ impl TextModel {
 
     /// Logits for hidden states of any leading shape.
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
-        ops::linear(hidden, &self.lm_head, None)
+        self.lm_head.forward(hidden)
     }
 
     pub fn dtype(&self) -> DType {
         self.embed.dtype()
     }
 
-    /// Every projection with its HF module name under `prefix` (`model.text_model`).
+    /// Every projection with its HF module name under `prefix` (`model.text_model`), and
+    /// `lm_head`.
     pub(crate) fn linears_mut<'a>(
         &'a mut self,
         prefix: &str,
@@ -265,6 +270,8 @@ impl TextModel {
             out.push((format!("{p}.mlp.up_proj"), &mut l.mlp.up));
             out.push((format!("{p}.mlp.down_proj"), &mut l.mlp.down));
         }
+        // HF's module name: lm_head sits beside `model`, not under the text model.
+        out.push(("lm_head".into(), &mut self.lm_head));
     }
 
     pub fn device(&self) -> &Device {

@@ -3,6 +3,7 @@
 
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 
 /// Configuration of the world, the robot, the camera, the tasks and the expert.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -190,7 +191,41 @@ impl Default for ExpertConfig {
     }
 }
 
+/// The world config a synthesized dataset records beside its frames.
+pub const WORLD_FILE: &str = "world.toml";
+
 impl SimConfig {
+    /// Reads a TOML world config (any subset of the fields; the rest keep their defaults).
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let cfg: SimConfig = toml::from_str(&text).map_err(|e| Error::Config {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+        cfg.validate().map_err(|e| Error::Config {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+        Ok(cfg)
+    }
+
+    /// The world of a dataset made by `data synth`: its `world.toml`, else the defaults at
+    /// the dataset's frame size.
+    pub fn of_dataset(dir: &Path, image_size: u32) -> Result<Self> {
+        let path = dir.join(WORLD_FILE);
+        if path.exists() {
+            return Self::load(&path);
+        }
+        Ok(SimConfig {
+            image_size,
+            ..SimConfig::default()
+        })
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("the world config serializes")
+    }
+
     /// Rejects values the world cannot run with, naming the field.
     pub fn validate(&self) -> Result<()> {
         let positive = [

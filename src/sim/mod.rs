@@ -26,6 +26,7 @@
 mod config;
 mod demo;
 mod episode;
+pub mod eval;
 mod expert;
 mod plot;
 mod render;
@@ -35,7 +36,7 @@ pub mod synth;
 mod world;
 
 pub use config::{
-    CameraConfig, ExpertConfig, RobotConfig, RoomConfig, SimConfig, TaskConfig, TICK_S,
+    CameraConfig, ExpertConfig, RobotConfig, RoomConfig, SimConfig, TaskConfig, TICK_S, WORLD_FILE,
 };
 pub use demo::{ExpertDemo, Step};
 pub use episode::{

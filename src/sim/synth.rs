@@ -47,6 +47,8 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &ProgressBar) -> Re
     let mut manifest = Manifest::twist(camera, limits, source);
     manifest.fps = Some(1.0 / cfg.control_period_s);
     let mut writer = DatasetWriter::with_options(out, manifest, opts.writer.clone())?;
+    // The world travels with its frames, so closed-loop evaluation can rebuild it.
+    writer.add_file(super::config::WORLD_FILE, cfg.to_toml().as_bytes())?;
     progress.set_length(opts.episodes);
     // A bounded number of attempts, so a config the expert cannot solve fails instead of looping.
     let max_attempts = opts.episodes * 2 + 16;

@@ -5,6 +5,7 @@ use super::optim::AdamW;
 use super::recipe::Recipe;
 use crate::action::{Action, ActionCodec, ActionContract, DIMS};
 use crate::data::{ActionStats, Dataset, Split};
+use crate::model::generate::greedy_among;
 use crate::model::lora::{LoraAdapter, LoraConfig};
 use crate::model::{LoadedModel, Mode};
 use crate::{Error, Result};
@@ -32,11 +33,12 @@ struct Example {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Evaluation {
     pub frames: usize,
-    /// Teacher-forced argmax accuracy over the action tokens (end token excluded).
+    /// Teacher-forced argmax accuracy over the action tokens (end token excluded), the
+    /// argmax taken among the tokens the codec allows, as constrained decoding does.
     pub token_accuracy: f64,
     pub baseline_token_accuracy: f64,
     /// Mean absolute error per dimension in physical units (m/s, rad/s), from the decoded
-    /// teacher-forced argmax tokens.
+    /// teacher-forced constrained argmax tokens.
     pub mae: [f64; DIMS],
     /// MAE of the per-dimension median of the training actions (the best constant for MAE).
     pub baseline_mae: [f64; DIMS],
@@ -450,8 +452,17 @@ fn evaluate(
     let mut refusals = 0;
     for ex in &val[..n] {
         let logits = target_logits(lm, ex, Mode::Infer, run_connector)?;
-        let pred = logits.argmax(candle_core::D::Minus1)?.to_vec1::<u32>()?;
         let want = &ex.ids[ex.n_prompt..];
+        // Teacher-forced, constrained as deployed decoding is: at each position the argmax
+        // among the tokens the codec allows after the true prefix.
+        let pred = (0..ex.n_target)
+            .map(|p| {
+                let allowed = codec.allowed_next(&want[..p]);
+                greedy_among(&logits.get(p)?, &allowed)?.ok_or_else(|| {
+                    Error::Invalid(format!("the codec allows no token at target position {p}"))
+                })
+            })
+            .collect::<Result<Vec<u32>>>()?;
         // Action tokens only: the last target is the end token.
         for p in 0..ex.n_target - 1 {
             hit += (pred[p] == want[p]) as usize;
@@ -593,21 +604,14 @@ fn restore(dir: &Path, adapter: &LoraAdapter, opt: &mut AdamW) -> Result<TrainSt
 
 /// A small line plot of the loss per step.
 fn loss_svg(losses: &[(u64, f64)]) -> String {
-    let (w, h, m) = (640.0, 320.0, 40.0);
-    let max_step = losses.last().map_or(1, |l| l.0).max(1) as f64;
-    let max_loss = losses.iter().map(|l| l.1).fold(1e-9, f64::max);
-    let pts: Vec<String> = losses
-        .iter()
-        .map(|&(s, l)| {
-            let x = m + (w - 2.0 * m) * s as f64 / max_step;
-            let y = h - m - (h - 2.0 * m) * l / max_loss;
-            format!("{x:.1},{y:.1}")
-        })
-        .collect();
-    format!(
-        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}"><rect width="100%" height="100%" fill="white"/><text x="{m}" y="20" font-size="14">training loss (max {max_loss:.3}) over {max_step} steps</text><line x1="{m}" y1="{b}" x2="{r}" y2="{b}" stroke="black"/><line x1="{m}" y1="{m}" x2="{m}" y2="{b}" stroke="black"/><polyline fill="none" stroke="#1f77b4" stroke-width="1.5" points="{p}"/></svg>"##,
-        b = h - m,
-        r = w - m,
-        p = pts.join(" ")
+    let points = losses.iter().map(|&(s, l)| (s as f64, l)).collect();
+    crate::plot::line_chart(
+        "training loss (action-token NLL)",
+        "step",
+        "loss",
+        &[crate::plot::Series {
+            name: "train",
+            points,
+        }],
     )
 }

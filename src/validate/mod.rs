@@ -1,0 +1,503 @@
+//! The action-drift gate: run a reference and a candidate policy on the same held-out frames
+//! and measure how differently they drive, next to how well each drives, against thresholds.
+
+mod report;
+
+pub use report::write_report;
+
+use crate::action::{Action, ActionCodec, DIMS};
+use crate::data::{Dataset, Split};
+use crate::policy::{Decision, Policy};
+use crate::{Error, Result};
+use indicatif::ProgressBar;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// One held-out frame with its demonstrated action.
+#[derive(Debug, Clone)]
+pub struct ValFrame {
+    pub image: PathBuf,
+    pub instruction: String,
+    pub truth: Action,
+}
+
+/// The frames of `split`, every `stride`-th one (1 = all), at most `max` (0 = no limit).
+pub fn frames(ds: &Dataset, split: Split, stride: usize, max: usize) -> Result<Vec<ValFrame>> {
+    let mut out = Vec::new();
+    for (i, row) in ds.rows(split)?.enumerate() {
+        let row = row?;
+        if i % stride.max(1) != 0 {
+            continue;
+        }
+        out.push(ValFrame {
+            image: ds.image_path(&row),
+            instruction: row.record.instruction.clone(),
+            truth: row.record.action,
+        });
+        if max > 0 && out.len() == max {
+            break;
+        }
+    }
+    if out.is_empty() {
+        return Err(Error::Dataset {
+            location: ds.root().display().to_string(),
+            msg: format!("the {split:?} split has no frames to validate on"),
+        });
+    }
+    Ok(out)
+}
+
+/// Pass/fail limits on the drift between reference and candidate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Thresholds {
+    /// Largest fraction of frames whose action tokens may differ from the reference's.
+    pub max_disagreement: f64,
+    /// Largest p99 absolute difference per dimension in physical units, by action name
+    /// (dimensions a file leaves out keep their defaults).
+    pub max_abs_error: std::collections::BTreeMap<String, f64>,
+    /// Largest fraction of frames the candidate may refuse beyond the reference's refusals.
+    pub max_extra_refusals: f64,
+}
+
+impl Default for Thresholds {
+    /// 5 % of frames may differ; p99 errors within 0.05 m/s and 0.15 rad/s (5 % of the
+    /// default robot's velocity spans); no more than 1 % extra refusals.
+    fn default() -> Self {
+        Thresholds {
+            max_disagreement: 0.05,
+            max_abs_error: [("linear_x".into(), 0.05), ("angular_z".into(), 0.15)]
+                .into_iter()
+                .collect(),
+            max_extra_refusals: 0.01,
+        }
+    }
+}
+
+impl Thresholds {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let mut t: Thresholds = toml::from_str(&text).map_err(|e| Error::Config {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+        // A file that lists some dimensions keeps the defaults of the others.
+        for (k, v) in Thresholds::default().max_abs_error {
+            t.max_abs_error.entry(k).or_insert(v);
+        }
+        t.validate().map_err(|msg| Error::Config {
+            path: path.display().to_string(),
+            msg,
+        })?;
+        Ok(t)
+    }
+
+    /// Sets one `--max-abs-error DIM=VALUE`.
+    pub fn set_abs_error(&mut self, spec: &str) -> Result<()> {
+        let bad = || Error::Invalid(format!("--max-abs-error {spec:?}: expected DIM=VALUE"));
+        let (dim, v) = spec.split_once('=').ok_or_else(bad)?;
+        let v: f64 = v.trim().parse().map_err(|_| bad())?;
+        self.max_abs_error.insert(dim.trim().to_string(), v);
+        self.validate().map_err(Error::Invalid)
+    }
+
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (name, v) in &self.max_abs_error {
+            if !Action::NAMES.contains(&name.as_str()) {
+                return Err(format!(
+                    "max_abs_error names {name:?}, not one of {:?}",
+                    Action::NAMES
+                ));
+            }
+            if !(v.is_finite() && *v >= 0.0) {
+                return Err(format!("max_abs_error.{name} = {v} must be >= 0"));
+            }
+        }
+        for (what, v) in [
+            ("max_disagreement", self.max_disagreement),
+            ("max_extra_refusals", self.max_extra_refusals),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("{what} = {v} must be a fraction in [0, 1]"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Difference statistics of one dimension between two policies.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DimDrift {
+    pub name: String,
+    pub unit: String,
+    pub mean_abs: f64,
+    pub p99_abs: f64,
+    pub max_abs: f64,
+    /// The same in codec steps (bins; the text codec's last decimal).
+    pub mean_bins: f64,
+    pub p99_bins: f64,
+    pub max_bins: f64,
+    /// Frames by distance in codec steps: 0, 1, .., 7, and 8 or more.
+    pub bin_histogram: Vec<u64>,
+}
+
+/// How differently policy `b` acts from policy `a` on the same frames.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Drift {
+    pub a: String,
+    pub b: String,
+    pub frames: usize,
+    /// Fraction of frames whose generated action tokens are identical.
+    pub token_agreement: f64,
+    pub dims: Vec<DimDrift>,
+}
+
+const HIST_BUCKETS: usize = 9;
+
+/// Decisions of two policies on the same frames, compared.
+pub fn drift(a: (&str, &[Decision]), b: (&str, &[Decision]), codec: &dyn ActionCodec) -> Drift {
+    let res = codec.contract().resolution();
+    let n = a.1.len().min(b.1.len());
+    let agree = (0..n).filter(|&i| a.1[i].tokens == b.1[i].tokens).count();
+    let dims = (0..DIMS)
+        .map(|d| {
+            let mut err: Vec<f64> = (0..n)
+                .map(|i| (a.1[i].action.to_array()[d] - b.1[i].action.to_array()[d]).abs() as f64)
+                .collect();
+            err.sort_by(f64::total_cmp);
+            let step = res[d] as f64;
+            let mut hist = vec![0u64; HIST_BUCKETS];
+            for e in &err {
+                // Decoded values sit on the codec's grid; round off float noise.
+                let k = ((e / step) + 1e-3).floor() as usize;
+                hist[k.min(HIST_BUCKETS - 1)] += 1;
+            }
+            let mean = err.iter().sum::<f64>() / n.max(1) as f64;
+            let p99 = percentile(&err, 0.99);
+            let max = err.last().copied().unwrap_or(0.0);
+            DimDrift {
+                name: Action::NAMES[d].into(),
+                unit: Action::UNITS[d].into(),
+                mean_abs: mean,
+                p99_abs: p99,
+                max_abs: max,
+                mean_bins: mean / step,
+                p99_bins: p99 / step,
+                max_bins: max / step,
+                bin_histogram: hist,
+            }
+        })
+        .collect();
+    Drift {
+        a: a.0.into(),
+        b: b.0.into(),
+        frames: n,
+        token_agreement: agree as f64 / n.max(1) as f64,
+        dims,
+    }
+}
+
+/// Nearest-rank percentile of sorted values.
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let k = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    sorted[k - 1]
+}
+
+/// How well one policy matches the demonstrations.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Quality {
+    pub name: String,
+    /// Fraction of frames whose action tokens all equal the demonstration's.
+    pub action_accuracy: f64,
+    /// Fraction of action tokens (end token excluded) equal to the demonstration's.
+    pub token_accuracy: f64,
+    /// Mean absolute error against the demonstrated action, per dimension.
+    pub mae: [f64; DIMS],
+    pub refusals: usize,
+}
+
+pub fn quality(
+    name: &str,
+    decisions: &[Decision],
+    frames: &[ValFrame],
+    codec: &dyn ActionCodec,
+) -> Quality {
+    let (mut exact, mut hit, mut count) = (0usize, 0usize, 0usize);
+    let mut mae = [0.0f64; DIMS];
+    for (dec, f) in decisions.iter().zip(frames) {
+        let want = codec.encode(f.truth);
+        let body = &want[..want.len() - 1];
+        let all_match = dec.refused.is_none() && dec.tokens.get(..body.len()) == Some(body);
+        exact += all_match as usize;
+        for (p, &t) in body.iter().enumerate() {
+            hit += (dec.tokens.get(p) == Some(&t)) as usize;
+            count += 1;
+        }
+        let (a, t) = (dec.action.to_array(), f.truth.to_array());
+        for d in 0..DIMS {
+            mae[d] += (a[d] - t[d]).abs() as f64;
+        }
+    }
+    let n = decisions.len().max(1) as f64;
+    Quality {
+        name: name.into(),
+        action_accuracy: exact as f64 / n,
+        token_accuracy: hit as f64 / count.max(1) as f64,
+        mae: mae.map(|m| m / n),
+        refusals: decisions.iter().filter(|d| d.refused.is_some()).count(),
+    }
+}
+
+/// Every policy's answer on every frame, with the image loaded once per frame.
+pub fn run_policies(
+    policies: &mut [(&str, &mut dyn Policy)],
+    frames: &[ValFrame],
+    bar: &ProgressBar,
+) -> Result<Vec<Vec<Decision>>> {
+    let mut out: Vec<Vec<Decision>> = policies.iter().map(|_| Vec::new()).collect();
+    bar.set_length(frames.len() as u64);
+    for f in frames {
+        let img = crate::model::image::load_frame(&f.image)?;
+        for ((name, p), decs) in policies.iter_mut().zip(out.iter_mut()) {
+            let d = p
+                .act(&img, &f.instruction)
+                .map_err(|e| Error::Invalid(format!("{name} on {}: {e}", f.image.display())))?;
+            decs.push(d);
+        }
+        bar.inc(1);
+    }
+    Ok(out)
+}
+
+/// The gate's answer.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Verdict {
+    pub pass: bool,
+    /// Every threshold that failed, in words.
+    pub failures: Vec<String>,
+}
+
+pub fn verdict(d: &Drift, reference: &Quality, candidate: &Quality, t: &Thresholds) -> Verdict {
+    let mut failures = Vec::new();
+    let disagreement = 1.0 - d.token_agreement;
+    if disagreement > t.max_disagreement {
+        failures.push(format!(
+            "{:.1} % of frames act differently from the reference (limit {:.1} %)",
+            100.0 * disagreement,
+            100.0 * t.max_disagreement
+        ));
+    }
+    for dim in &d.dims {
+        if let Some(&lim) = t.max_abs_error.get(&dim.name) {
+            if dim.p99_abs > lim {
+                failures.push(format!(
+                    "{} p99 error {:.4} {} exceeds {lim} {}",
+                    dim.name, dim.p99_abs, dim.unit, dim.unit
+                ));
+            }
+        }
+    }
+    let extra =
+        candidate.refusals.saturating_sub(reference.refusals) as f64 / d.frames.max(1) as f64;
+    if extra > t.max_extra_refusals {
+        failures.push(format!(
+            "the candidate refuses {} frames the reference does not ({:.1} %, limit {:.1} %)",
+            candidate.refusals.saturating_sub(reference.refusals),
+            100.0 * extra,
+            100.0 * t.max_extra_refusals
+        ));
+    }
+    Verdict {
+        pass: failures.is_empty(),
+        failures,
+    }
+}
+
+/// A frame where the candidate strays furthest, for the report.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct WorstFrame {
+    pub image: PathBuf,
+    /// The copy in the report folder.
+    pub copy: String,
+    pub instruction: String,
+    pub truth: Action,
+    pub reference: Action,
+    pub candidate: Action,
+    pub reference_tokens: Vec<u32>,
+    pub candidate_tokens: Vec<u32>,
+    /// Sum over dimensions of the difference in codec steps.
+    pub distance_bins: f64,
+}
+
+/// The `k` frames with the largest reference/candidate distance (non-zero only).
+pub fn worst_frames(
+    reference: &[Decision],
+    candidate: &[Decision],
+    frames: &[ValFrame],
+    codec: &dyn ActionCodec,
+    k: usize,
+) -> Vec<WorstFrame> {
+    let res = codec.contract().resolution();
+    let mut scored: Vec<(f64, usize)> = (0..frames.len().min(reference.len()).min(candidate.len()))
+        .map(|i| {
+            let (a, b) = (
+                reference[i].action.to_array(),
+                candidate[i].action.to_array(),
+            );
+            let dist = (0..DIMS)
+                .map(|d| ((a[d] - b[d]).abs() / res[d]) as f64)
+                .sum::<f64>();
+            (dist, i)
+        })
+        .filter(|&(d, i)| d > 1e-6 || reference[i].tokens != candidate[i].tokens)
+        .collect();
+    scored.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
+    scored
+        .into_iter()
+        .take(k)
+        .enumerate()
+        .map(|(rank, (dist, i))| WorstFrame {
+            image: frames[i].image.clone(),
+            copy: format!(
+                "worst/{rank:02}_{}",
+                frames[i]
+                    .image
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            ),
+            instruction: frames[i].instruction.clone(),
+            truth: frames[i].truth,
+            reference: reference[i].action,
+            candidate: candidate[i].action,
+            reference_tokens: reference[i].tokens.clone(),
+            candidate_tokens: candidate[i].tokens.clone(),
+            distance_bins: dist,
+        })
+        .collect()
+}
+
+/// Everything `litevla validate` found.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Report {
+    pub tool_version: String,
+    pub reference: String,
+    pub candidate: String,
+    pub data: String,
+    pub split: String,
+    pub frames: usize,
+    pub thresholds: Thresholds,
+    /// Reference against candidate: what the gate judges.
+    pub drift: Drift,
+    /// Stage attribution, when an F32 GGUF of the same model was given: reference against
+    /// it (conversion and preprocessing error, should be zero) and it against the candidate
+    /// (quantization error).
+    pub conversion: Option<Drift>,
+    pub quantization: Option<Drift>,
+    /// Each policy against the demonstrations.
+    pub quality: Vec<Quality>,
+    pub worst: Vec<WorstFrame>,
+    pub verdict: Verdict,
+    /// Set when validation could not run (exit code 2); the other fields are then empty.
+    pub error: Option<String>,
+}
+
+impl Report {
+    /// The report of a validation that could not run (a policy failed to load, e.g. its
+    /// action contract differs): exit code 2, with the reason.
+    pub fn could_not_run(
+        reference: &str,
+        candidate: &str,
+        data: (&str, Split),
+        thresholds: &Thresholds,
+        error: String,
+    ) -> Self {
+        Report {
+            tool_version: env!("CARGO_PKG_VERSION").into(),
+            reference: reference.into(),
+            candidate: candidate.into(),
+            data: data.0.into(),
+            split: format!("{:?}", data.1).to_lowercase(),
+            frames: 0,
+            thresholds: thresholds.clone(),
+            drift: Drift::default(),
+            conversion: None,
+            quantization: None,
+            quality: Vec::new(),
+            worst: Vec::new(),
+            verdict: Verdict {
+                pass: false,
+                failures: vec![error.clone()],
+            },
+            error: Some(error),
+        }
+    }
+}
+
+/// Inputs of one validation, named for the report.
+pub struct Subjects<'a> {
+    pub reference: (&'a str, &'a mut dyn Policy),
+    pub candidate: (&'a str, &'a mut dyn Policy),
+    /// The F32 GGUF of the same model, for stage attribution.
+    pub f32_gguf: Option<(&'a str, &'a mut dyn Policy)>,
+}
+
+/// Runs every subject on `frames` and judges the candidate.
+pub fn validate(
+    subjects: Subjects<'_>,
+    frames: &[ValFrame],
+    codec: &dyn ActionCodec,
+    thresholds: &Thresholds,
+    data: (&str, Split),
+    bar: &ProgressBar,
+) -> Result<Report> {
+    let (rn, cn) = (
+        subjects.reference.0.to_string(),
+        subjects.candidate.0.to_string(),
+    );
+    let fname = subjects.f32_gguf.as_ref().map(|s| s.0.to_string());
+    let mut list: Vec<(&str, &mut dyn Policy)> = vec![subjects.reference, subjects.candidate];
+    if let Some(s) = subjects.f32_gguf {
+        list.push(s);
+    }
+    let decisions = run_policies(&mut list, frames, bar)?;
+    let (r, c) = (&decisions[0], &decisions[1]);
+    let d = drift((&rn, r), (&cn, c), codec);
+    let mut quality_rows = vec![
+        quality(&rn, r, frames, codec),
+        quality(&cn, c, frames, codec),
+    ];
+    let (conversion, quantization) = match (&fname, decisions.get(2)) {
+        (Some(f), Some(fd)) => {
+            quality_rows.push(quality(f, fd, frames, codec));
+            (
+                Some(drift((&rn, r), (f, fd), codec)),
+                Some(drift((f, fd), (&cn, c), codec)),
+            )
+        }
+        _ => (None, None),
+    };
+    let verdict = verdict(&d, &quality_rows[0], &quality_rows[1], thresholds);
+    Ok(Report {
+        tool_version: env!("CARGO_PKG_VERSION").into(),
+        reference: rn,
+        candidate: cn,
+        data: data.0.into(),
+        split: format!("{:?}", data.1).to_lowercase(),
+        frames: frames.len(),
+        thresholds: thresholds.clone(),
+        drift: d,
+        conversion,
+        quantization,
+        quality: quality_rows,
+        worst: worst_frames(r, c, frames, codec, 8),
+        verdict,
+        error: None,
+    })
+}
+
+#[cfg(test)]
+mod tests;
