@@ -1,5 +1,5 @@
-//! The exported GGUF pair in stock llama.cpp (llama-cpp-2 + mtmd): it loads, mtmd lays out a
-//! frame exactly as our processor does, and greedy decoding on the F32 export follows candle.
+//! The exported GGUF pair in stock llama.cpp (llama-cpp-2 + mtmd): it loads, and greedy decoding
+//! on the F32 export follows candle (logits within 1e-3). tests/runtime.rs proves the layout.
 //! One test function, because llama.cpp allows one backend per process.
 
 use candle_core::Device;
@@ -14,8 +14,7 @@ use llama_cpp_2::llama_batch::LlamaBatch;
 use llama_cpp_2::model::params::LlamaModelParams;
 use llama_cpp_2::model::LlamaModel;
 use llama_cpp_2::mtmd::{
-    mtmd_default_marker, MtmdBitmap, MtmdContext, MtmdContextParams, MtmdInputChunkType,
-    MtmdInputText,
+    mtmd_default_marker, MtmdBitmap, MtmdContext, MtmdContextParams, MtmdInputText,
 };
 use llama_cpp_2::token::LlamaToken;
 use std::ffi::CString;
@@ -163,22 +162,8 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
                 &[&bitmap],
             )
             .unwrap();
-        // mtmd's ids with each image chunk standing for its <image> slots.
-        let mut ids = Vec::new();
-        for i in 0..chunks.len() {
-            let c = chunks.get(i).unwrap();
-            match c.chunk_type() {
-                MtmdInputChunkType::Text => {
-                    ids.extend(c.text_tokens().unwrap().iter().map(|t| t.0 as u32))
-                }
-                MtmdInputChunkType::Image => ids.extend(std::iter::repeat_n(
-                    candle.config.image_token_id,
-                    c.n_tokens(),
-                )),
-                MtmdInputChunkType::Audio => panic!("audio chunk"),
-            }
-        }
-        assert_eq!(ids, enc.input_ids, "mtmd token layout == candle processor");
+        // The token layout (mtmd == our processor) is proven through the runtime in
+        // tests/runtime.rs; here only the positions, which the decode steps continue.
         assert_eq!(chunks.total_positions() as usize, enc.input_ids.len());
 
         let n_prompt = chunks

@@ -136,7 +136,7 @@ fn llama_lays_out_the_prompt_as_candle_and_one_encode_equals_two() {
     let f = fixture();
     let lm = LoadedModel::load(f.checkpoint.to_str().unwrap(), &candle_core::Device::Cpu).unwrap();
     let (_, gguf) = &f.bins;
-    let mmproj = spec(gguf, None, exact()).mmproj_path();
+    let mmproj = spec(gguf, None, exact()).mmproj_path().unwrap();
     let mut reuse = LlamaPolicy::open(gguf, &mmproj, None, &exact()).unwrap();
     let full_opts = EngineOptions {
         reuse_tile_embedding: false,

@@ -117,20 +117,13 @@ fn progress_bar(what: &'static str) -> ProgressBar {
     )
 }
 
-/// The checkpoint the GGUF was exported from, per its manifest beside it.
+/// The checkpoint the GGUF was exported from, per the `NAME.manifest.json` export wrote beside
+/// it (one per NAME, whatever the quant).
 fn manifest_source(text: &Path) -> Option<String> {
-    let dir = text.parent()?;
-    for e in std::fs::read_dir(dir).ok()? {
-        let p = e.ok()?.path();
-        if p.to_string_lossy().ends_with(".manifest.json") {
-            let m: serde_json::Value =
-                serde_json::from_str(&std::fs::read_to_string(&p).ok()?).ok()?;
-            if Path::new(m["text"]["path"].as_str()?).file_name() == text.file_name() {
-                return m["source"].as_str().map(String::from);
-            }
-        }
-    }
-    None
+    let name = crate::runtime::export_name(text);
+    let path = text.with_file_name(format!("{name}.manifest.json"));
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    m["source"].as_str().map(String::from)
 }
 
 fn spec(a: &BenchArgs) -> PolicySpec {
@@ -183,7 +176,11 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
     let threads = spec.engine.threads();
     let info = RunInfo {
         model: a.model.clone(),
-        mmproj: gguf.then(|| spec.mmproj_path().display().to_string()),
+        mmproj: if gguf {
+            Some(spec.mmproj_path()?.display().to_string())
+        } else {
+            None
+        },
         engine: if gguf { "llama.cpp" } else { "candle" },
         threads,
         warmup: a.warmup,
@@ -220,7 +217,8 @@ fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut
     let cli = "llama-mtmd-cli";
     match (&a.llama_mtmd_cli, spec.is_gguf()) {
         (Some(bin), true) if bin.is_file() => {
-            let mmproj = spec.mmproj_path();
+            // The engine opened it already, so it resolves.
+            let mmproj = spec.mmproj_path().unwrap_or_default();
             let peer = MtmdCliPeer {
                 binary: bin,
                 text: Path::new(&a.model),

@@ -81,7 +81,8 @@ impl SmolVlm {
     /// exact pixels (the processor passes a tile-sized image through unchanged), so the tower
     /// runs once and its output serves both slots.
     pub fn frame_features(&self, pixels: &PixelValues, mode: Mode) -> Result<Tensor> {
-        let t = &pixels.tensor;
+        // Pixels are made on the CPU; a no-op unless the model lives on a GPU.
+        let t = &pixels.tensor.to_device(self.text.device())?;
         if pixels.grid.rows * pixels.grid.cols == 1 && t.dim(0)? == 2 {
             let one = self.image_features(&t.narrow(0, 0, 1)?, mode)?;
             return Tensor::cat(&[&one, &one], 0);

@@ -8,11 +8,13 @@ pub use llama::{LayoutChunk, LlamaPolicy};
 
 use crate::action::contract::CONTRACT_FILE;
 use crate::action::ActionContract;
+use crate::export::Quant;
 use crate::model::lora::LoraAdapter;
 use crate::model::policy::CandlePolicy;
 use crate::model::LoadedModel;
 use crate::policy::Policy;
 use crate::{Error, Result};
+use clap::ValueEnum;
 use std::path::{Path, PathBuf};
 
 /// Fine-tuning writes the contract it trained with beside the adapter under this name.
@@ -94,14 +96,53 @@ impl PolicySpec {
             .is_some_and(|e| e.eq_ignore_ascii_case("gguf"))
     }
 
-    /// The mmproj the GGUF branch loads.
-    pub fn mmproj_path(&self) -> PathBuf {
-        self.mmproj.clone().unwrap_or_else(|| {
-            let text = Path::new(&self.model);
-            let name = text.file_name().unwrap_or_default().to_string_lossy();
-            text.with_file_name(format!("mmproj-{name}"))
-        })
+    /// The mmproj the GGUF branch loads: `mmproj` if given; else what `litevla export` writes
+    /// beside `NAME-<quant>.gguf`, `mmproj-NAME-<mmproj quant>.gguf` (by default f16 for every
+    /// quantized text file): `mmproj-<file name>` when it exists, else the one such file.
+    pub fn mmproj_path(&self) -> Result<PathBuf> {
+        if let Some(p) = &self.mmproj {
+            return Ok(p.clone());
+        }
+        let text = Path::new(&self.model);
+        let file = text.file_name().unwrap_or_default().to_string_lossy();
+        let same = text.with_file_name(format!("mmproj-{file}"));
+        if same.is_file() {
+            return Ok(same);
+        }
+        let name = export_name(text);
+        let found: Vec<PathBuf> = Quant::value_variants()
+            .iter()
+            .map(|q| text.with_file_name(format!("mmproj-{name}-{}.gguf", q.suffix())))
+            .filter(|p| p.is_file())
+            .collect();
+        match found.as_slice() {
+            [one] => Ok(one.clone()),
+            [] => Err(Error::ModelNotFound(format!(
+                "no mmproj beside {} ({} or mmproj-{name}-<quant>.gguf); pass --mmproj",
+                text.display(),
+                same.display()
+            ))),
+            many => Err(Error::Invalid(format!(
+                "several mmproj files beside {}: {}; pass --mmproj",
+                text.display(),
+                many.iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))),
+        }
     }
+}
+
+/// `NAME` of an exported `NAME-<quant>.gguf` (the file stem when there is no quant suffix).
+pub fn export_name(text: &Path) -> String {
+    let file = text.file_name().unwrap_or_default().to_string_lossy();
+    let stem = file.strip_suffix(".gguf").unwrap_or(&file);
+    Quant::value_variants()
+        .iter()
+        .find_map(|q| stem.strip_suffix(&format!("-{}", q.suffix())))
+        .unwrap_or(stem)
+        .to_string()
 }
 
 /// The one loader: a `.gguf` model opens the llama.cpp engine, anything else the candle
@@ -121,13 +162,15 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
         }
         let policy = LlamaPolicy::open(
             Path::new(&spec.model),
-            &spec.mmproj_path(),
+            &spec.mmproj_path()?,
             expected.as_ref(),
             &spec.engine,
         )?;
         return Ok(Box::new(policy));
     }
-    let mut lm = LoadedModel::load(&spec.model, &candle_core::Device::Cpu)?;
+    // The GPU when built with `cuda` and one is present, else the CPU.
+    let device = candle_core::Device::cuda_if_available(0)?;
+    let mut lm = LoadedModel::load(&spec.model, &device)?;
     if let Some(dir) = &spec.adapter {
         LoraAdapter::load(&mut lm.model, dir)?;
     }
@@ -167,4 +210,34 @@ fn default_contract(
              checkpoint (or {ADAPTER_CONTRACT_FILE} beside the adapter)"
         ))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_exported_mmproj_is_found_beside_the_text_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let touch = |n: &str| std::fs::write(dir.path().join(n), b"").unwrap();
+        let spec = |n: &str| PolicySpec {
+            model: dir.path().join(n).display().to_string(),
+            ..PolicySpec::default()
+        };
+        touch("m-q4_k_m.gguf");
+        assert!(spec("m-q4_k_m.gguf").mmproj_path().is_err());
+        touch("mmproj-m-f16.gguf");
+        let got = spec("m-q4_k_m.gguf").mmproj_path().unwrap();
+        assert_eq!(got, dir.path().join("mmproj-m-f16.gguf"));
+        touch("mmproj-m-f32.gguf");
+        let err = spec("m-q4_k_m.gguf").mmproj_path().unwrap_err().to_string();
+        assert!(err.contains("several"), "{err}");
+        touch("mmproj-m-q4_k_m.gguf");
+        let got = spec("m-q4_k_m.gguf").mmproj_path().unwrap();
+        assert_eq!(
+            got,
+            dir.path().join("mmproj-m-q4_k_m.gguf"),
+            "same name first"
+        );
+    }
 }
