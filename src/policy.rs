@@ -34,6 +34,11 @@ pub struct Decision {
 /// Anything that drives: the candle reference, the llama.cpp engine, the simulator's expert.
 pub trait Policy {
     fn act(&mut self, frame: &image::RgbImage, instruction: &str) -> crate::Result<Decision>;
+
+    /// The action contract the policy decodes with (`None` for policies without tokens).
+    fn contract(&self) -> Option<&crate::action::ActionContract> {
+        None
+    }
 }
 
 /// No engine decodes more than this per frame: the longest codec answer (text) is 12 tokens.

@@ -14,6 +14,8 @@ mod scaffold;
 
 mod export;
 
+mod validate;
+
 mod bench;
 
 #[derive(Debug, Parser)]
@@ -47,6 +49,9 @@ pub enum Command {
     Export(export::ExportArgs),
     /// End-to-end latency of a policy (GGUF pair or checkpoint), with peers; see docs/runtime.md.
     Bench(bench::BenchArgs),
+    /// The action-drift gate: reference vs candidate on held-out frames (exit 0 pass, 1 fail,
+    /// 2 could not run).
+    Validate(validate::ValidateArgs),
 }
 
 pub fn init_tracing(verbose: u8) {
@@ -71,6 +76,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Data(a) => data::run(a),
         Command::FineTune(a) => fine_tune::run(a),
         Command::Export(a) => export::run(a),
+        Command::Validate(a) => validate::run(a),
         Command::Bench(a) => bench::run(a),
     }
 }

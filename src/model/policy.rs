@@ -83,4 +83,8 @@ impl Policy for CandlePolicy {
             },
         })
     }
+
+    fn contract(&self) -> Option<&crate::action::ActionContract> {
+        Some(self.codec().contract())
+    }
 }

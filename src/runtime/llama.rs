@@ -541,4 +541,8 @@ impl Policy for LlamaPolicy {
             },
         })
     }
+
+    fn contract(&self) -> Option<&crate::action::ActionContract> {
+        Some(self.codec().contract())
+    }
 }

@@ -69,6 +69,10 @@ pub struct RoomConfig {
     pub min_objects: usize,
     /// Most objects (at most 8: 4 colours x 2 shapes). Default 5.
     pub max_objects: usize,
+    /// Draw floor and wall textures, colours and lighting per episode (domain
+    /// randomization). Off: every room has the same neutral look, so only the layout
+    /// varies (the tiny demo model learns that from few frames). Default true.
+    pub randomize_appearance: bool,
 }
 
 /// What counts as success, and how tasks are drawn.
@@ -159,6 +163,7 @@ impl Default for RoomConfig {
             max_size_m: 6.0,
             min_objects: 3,
             max_objects: 5,
+            randomize_appearance: true,
         }
     }
 }

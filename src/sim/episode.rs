@@ -158,7 +158,11 @@ fn sample_layout(rng: &mut ChaCha8Rng, cfg: &SimConfig) -> Option<World> {
         depth,
         wall_height: rng.random_range(0.8..1.4),
         objects,
-        appearance: sample_appearance(rng),
+        // Drawn either way, so the same seed gives the same layout with or without it.
+        appearance: match sample_appearance(rng) {
+            a if room.randomize_appearance => a,
+            a => neutral_appearance(a.noise_seed),
+        },
     })
 }
 
@@ -280,6 +284,25 @@ fn sample_appearance(rng: &mut ChaCha8Rng) -> Appearance {
         ambient: rng.random_range(0.25..0.45),
         exposure: rng.random_range(0.85..1.15),
         noise_seed: rng.random(),
+    }
+}
+
+/// One fixed look: light grey checker floor, plain off-white walls, light from above.
+fn neutral_appearance(noise_seed: u32) -> Appearance {
+    Appearance {
+        floor_pattern: FloorPattern::Checker,
+        floor_scale_m: 0.5,
+        floor_a: hsv_linear(0.0, 0.0, 0.55),
+        floor_b: hsv_linear(0.0, 0.0, 0.45),
+        wall_pattern: WallPattern::Plain,
+        wall_colors: [hsv_linear(40.0, 0.05, 0.8); 4],
+        wall_accent: hsv_linear(40.0, 0.05, 0.6),
+        ceiling: hsv_linear(40.0, 0.05, 0.9),
+        light_dir: [0.3, 0.2, 0.93],
+        light_color: [1.0, 1.0, 1.0],
+        ambient: 0.35,
+        exposure: 1.0,
+        noise_seed,
     }
 }
 

@@ -77,18 +77,37 @@ impl Default for Thresholds {
 impl Thresholds {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let mut t: Thresholds = toml::from_str(&text).map_err(|e| Error::Config {
-            path: path.display().to_string(),
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// A thresholds file, or a recipe whose `[validate]` table holds them.
+    pub fn load_any(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let origin = path.display().to_string();
+        let doc: toml::Table = toml::from_str(&text).map_err(|e| Error::Config {
+            path: origin.clone(),
             msg: e.to_string(),
         })?;
+        match doc.get("validate") {
+            Some(v) if doc.contains_key("base_model") => Self::from_toml(
+                &toml::to_string(v).expect("a TOML value serializes"),
+                &format!("{origin} [validate]"),
+            ),
+            _ => Self::from_toml(&text, &origin),
+        }
+    }
+
+    fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let bad = |msg: String| Error::Config {
+            path: origin.to_string(),
+            msg,
+        };
+        let mut t: Thresholds = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         // A file that lists some dimensions keeps the defaults of the others.
         for (k, v) in Thresholds::default().max_abs_error {
             t.max_abs_error.entry(k).or_insert(v);
         }
-        t.validate().map_err(|msg| Error::Config {
-            path: path.display().to_string(),
-            msg,
-        })?;
+        t.validate().map_err(bad)?;
         Ok(t)
     }
 
@@ -453,7 +472,7 @@ pub fn validate(
     thresholds: &Thresholds,
     data: (&str, Split),
     bar: &ProgressBar,
-) -> Result<Report> {
+) -> Result<(Report, (Vec<Decision>, Vec<Decision>))> {
     let (rn, cn) = (
         subjects.reference.0.to_string(),
         subjects.candidate.0.to_string(),
@@ -463,7 +482,7 @@ pub fn validate(
     if let Some(s) = subjects.f32_gguf {
         list.push(s);
     }
-    let decisions = run_policies(&mut list, frames, bar)?;
+    let mut decisions = run_policies(&mut list, frames, bar)?;
     let (r, c) = (&decisions[0], &decisions[1]);
     let d = drift((&rn, r), (&cn, c), codec);
     let mut quality_rows = vec![
@@ -481,7 +500,7 @@ pub fn validate(
         _ => (None, None),
     };
     let verdict = verdict(&d, &quality_rows[0], &quality_rows[1], thresholds);
-    Ok(Report {
+    let report = Report {
         tool_version: env!("CARGO_PKG_VERSION").into(),
         reference: rn,
         candidate: cn,
@@ -496,7 +515,11 @@ pub fn validate(
         worst: worst_frames(r, c, frames, codec, 8),
         verdict,
         error: None,
-    })
+    };
+    decisions.truncate(2);
+    let c = decisions.pop().expect("candidate");
+    let r = decisions.pop().expect("reference");
+    Ok((report, (r, c)))
 }
 
 #[cfg(test)]

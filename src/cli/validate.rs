@@ -1,0 +1,245 @@
+//! `litevla validate`: the action-drift gate between an FP32 reference and a candidate.
+//! Exit code 0 pass, 1 fail, 2 could not run; a report is written in every case.
+
+use crate::data::{Dataset, Split};
+use crate::policy::Policy;
+use crate::runtime::{open_policy, EngineOptions, PolicySpec};
+use crate::validate::{frames, validate, write_report, Report, Subjects, Thresholds};
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Debug, Args)]
+pub struct ValidateArgs {
+    /// The FP32 reference: a (merged) checkpoint folder or hub id, or a GGUF.
+    #[arg(long)]
+    pub reference: String,
+    /// A PEFT adapter applied to the reference checkpoint.
+    #[arg(long)]
+    pub reference_adapter: Option<PathBuf>,
+    /// The candidate: an exported text GGUF (or any policy `--reference` accepts).
+    #[arg(long)]
+    pub candidate: String,
+    /// The candidate's mmproj (default: the one export wrote beside it).
+    #[arg(long)]
+    pub mmproj: Option<PathBuf>,
+    /// An F32 GGUF of the same model, for stage attribution (conversion vs quantization).
+    /// Default: `NAME-f32.gguf` beside the candidate, when it exists and is not the candidate.
+    #[arg(long)]
+    pub f32: Option<PathBuf>,
+    /// Skip stage attribution even when an F32 GGUF is beside the candidate.
+    #[arg(long)]
+    pub no_f32: bool,
+    /// Dataset with the held-out frames.
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, value_enum, default_value = "val")]
+    pub split: SplitArg,
+    /// Use every N-th frame of the split.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// At most this many frames (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub max_frames: usize,
+    /// Thresholds file (TOML: max_disagreement, [max_abs_error], max_extra_refusals), or a
+    /// recipe whose `[validate]` table holds them.
+    #[arg(long)]
+    pub thresholds: Option<PathBuf>,
+    /// Largest fraction of frames whose action tokens may differ.
+    #[arg(long)]
+    pub max_disagreement: Option<f64>,
+    /// Largest p99 error of one dimension, `DIM=VALUE` in its unit (repeatable).
+    #[arg(long)]
+    pub max_abs_error: Vec<String>,
+    /// Report folder (report.json, report.md, plots, worst frames).
+    #[arg(long, default_value = "reports/validate")]
+    pub out: PathBuf,
+    /// llama.cpp threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SplitArg {
+    Train,
+    Val,
+}
+
+impl From<SplitArg> for Split {
+    fn from(s: SplitArg) -> Split {
+        match s {
+            SplitArg::Train => Split::Train,
+            SplitArg::Val => Split::Val,
+        }
+    }
+}
+
+fn thresholds(a: &ValidateArgs) -> anyhow::Result<Thresholds> {
+    let mut t = match &a.thresholds {
+        Some(p) => Thresholds::load_any(p)?,
+        None => Thresholds::default(),
+    };
+    if let Some(p) = a.max_disagreement {
+        t.max_disagreement = p;
+    }
+    for spec in &a.max_abs_error {
+        t.set_abs_error(spec)?;
+    }
+    t.validate().map_err(anyhow::Error::msg)?;
+    Ok(t)
+}
+
+/// The F32 GGUF to attribute stages with, if any.
+fn f32_path(a: &ValidateArgs) -> Option<PathBuf> {
+    if a.no_f32 {
+        return None;
+    }
+    if let Some(p) = &a.f32 {
+        return Some(p.clone());
+    }
+    let cand = Path::new(&a.candidate);
+    cand.extension()
+        .filter(|e| e.eq_ignore_ascii_case("gguf"))?;
+    let base = crate::runtime::export_name(cand);
+    let f = cand.with_file_name(format!("{base}-f32.gguf"));
+    (f.is_file() && f != cand).then_some(f)
+}
+
+pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
+    let t = thresholds(&a)?;
+    let split: Split = a.split.into();
+    let data = a.data.display().to_string();
+    match gate(&a, &t, split) {
+        Ok((report, decisions)) => {
+            write_report(
+                &a.out,
+                &report,
+                Some((decisions.0.as_slice(), decisions.1.as_slice())),
+            )?;
+            print_summary(&report, &a.out);
+            Ok(if report.verdict.pass {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            })
+        }
+        Err(e) => {
+            let msg = format!("{e:#}");
+            let report =
+                Report::could_not_run(&a.reference, &a.candidate, (&data, split), &t, msg.clone());
+            write_report(&a.out, &report, None)?;
+            eprintln!("error: validation could not run: {msg}");
+            eprintln!("report: {}", a.out.join("report.md").display());
+            Ok(ExitCode::from(2))
+        }
+    }
+}
+
+type Decisions = (Vec<crate::policy::Decision>, Vec<crate::policy::Decision>);
+
+fn gate(a: &ValidateArgs, t: &Thresholds, split: Split) -> anyhow::Result<(Report, Decisions)> {
+    let engine = EngineOptions {
+        threads: a.threads,
+        ..Default::default()
+    };
+    let open = |model: &str, adapter: Option<PathBuf>, mmproj: Option<PathBuf>| {
+        let spec = PolicySpec {
+            model: model.to_string(),
+            adapter,
+            mmproj,
+            engine: engine.clone(),
+            ..Default::default()
+        };
+        open_policy(&spec).with_context(|| format!("loading {model}"))
+    };
+    let ds = Dataset::open(&a.data)?;
+    let frames = frames(&ds, split, a.stride, a.max_frames)?;
+    let mut reference = open(&a.reference, a.reference_adapter.clone(), None)?;
+    let contract = reference
+        .contract()
+        .cloned()
+        .context("the reference policy has no action contract")?;
+    let mut candidate = open(&a.candidate, None, a.mmproj.clone())?;
+    // Both must speak the same action language, or no comparison means anything.
+    let cand_contract = candidate
+        .contract()
+        .context("the candidate policy has no action contract")?;
+    contract.ensure_same(cand_contract, &a.candidate)?;
+    let f32_file = f32_path(a);
+    let mut f32_policy = match &f32_file {
+        Some(p) => {
+            let pol = open(&p.display().to_string(), None, None)?;
+            if let Some(c) = pol.contract() {
+                contract.ensure_same(c, &p.display().to_string())?;
+            }
+            Some(pol)
+        }
+        None => None,
+    };
+    let codec = contract.codec()?;
+    let bar = ProgressBar::new(frames.len() as u64).with_style(
+        ProgressStyle::with_template("validate {bar:40} {pos}/{len} frames {elapsed} (eta {eta})")
+            .expect("static template"),
+    );
+    let f32_name = f32_file.as_ref().map(|p| p.display().to_string());
+    let subjects = Subjects {
+        reference: (&a.reference, reference.as_mut() as &mut dyn Policy),
+        candidate: (&a.candidate, candidate.as_mut() as &mut dyn Policy),
+        f32_gguf: match (&f32_name, f32_policy.as_mut()) {
+            (Some(n), Some(p)) => Some((n.as_str(), p.as_mut() as &mut dyn Policy)),
+            _ => None,
+        },
+    };
+    let data = a.data.display().to_string();
+    let (report, decisions) = validate(subjects, &frames, codec.as_ref(), t, (&data, split), &bar)?;
+    bar.finish_and_clear();
+    Ok((report, decisions))
+}
+
+fn print_summary(r: &Report, out: &Path) {
+    let d = &r.drift;
+    println!(
+        "{} vs {}: {} frames, token agreement {:.2} %",
+        r.candidate,
+        r.reference,
+        r.frames,
+        100.0 * d.token_agreement
+    );
+    for dim in &d.dims {
+        println!(
+            "  {:<10} mean {:.4} p99 {:.4} max {:.4} {} ({:.2} / {:.2} / {:.2} bins)",
+            dim.name,
+            dim.mean_abs,
+            dim.p99_abs,
+            dim.max_abs,
+            dim.unit,
+            dim.mean_bins,
+            dim.p99_bins,
+            dim.max_bins
+        );
+    }
+    if let (Some(c), Some(q)) = (&r.conversion, &r.quantization) {
+        println!(
+            "  stages: conversion agreement {:.2} %, quantization agreement {:.2} %",
+            100.0 * c.token_agreement,
+            100.0 * q.token_agreement
+        );
+    }
+    for q in &r.quality {
+        println!(
+            "  vs demonstrations: {:<40} token acc {:.3}, MAE {:.4} m/s {:.4} rad/s, {} refusals",
+            q.name, q.token_accuracy, q.mae[0], q.mae[1], q.refusals
+        );
+    }
+    if r.verdict.pass {
+        println!("PASS");
+    } else {
+        println!("FAIL");
+        for f in &r.verdict.failures {
+            println!("  - {f}");
+        }
+    }
+    println!("report: {}", out.join("report.md").display());
+}
