@@ -50,6 +50,101 @@ pub fn persist(tmp: &Path, path: &Path) -> Result<()> {
     })
 }
 
+/// A directory built under a temporary sibling name and moved into place as a whole, so a
+/// failed or killed run never leaves a half-written folder under the final name. Dropped
+/// without [`StagedDir::commit`], the staging folder is removed.
+pub struct StagedDir {
+    path: PathBuf,
+    out: PathBuf,
+    /// Where an existing `out` with content is moved while the new one takes its name.
+    replaced: Option<PathBuf>,
+    committed: bool,
+}
+
+impl StagedDir {
+    /// Refuses an existing non-empty `out` unless `force`; `tag` names the stage in the
+    /// staging folder's name (`.NAME.TAG-PID`).
+    pub fn begin(out: &Path, force: bool, tag: &str) -> Result<Self> {
+        let name = out
+            .file_name()
+            .ok_or_else(|| {
+                Error::Invalid(format!(
+                    "{}: the output must name a directory",
+                    out.display()
+                ))
+            })?
+            .to_string_lossy()
+            .into_owned();
+        let exists = out.exists();
+        if exists && !out.is_dir() {
+            return Err(Error::Invalid(format!(
+                "{} exists and is not a directory",
+                out.display()
+            )));
+        }
+        let replace = exists && {
+            let mut entries = std::fs::read_dir(out).map_err(|e| Error::io(out, e))?;
+            entries.next().is_some()
+        };
+        if replace && !force {
+            return Err(Error::NotEmpty(out.to_path_buf()));
+        }
+        let parent = match out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
+        let pid = std::process::id();
+        let path = parent.join(format!(".{name}.{tag}-{pid}"));
+        let replaced = replace.then(|| parent.join(format!(".{name}.replaced-{pid}")));
+        if path.exists() {
+            std::fs::remove_dir_all(&path).map_err(|e| Error::io(&path, e))?;
+        }
+        std::fs::create_dir(&path).map_err(|e| Error::io(&path, e))?;
+        Ok(Self {
+            path,
+            out: out.to_path_buf(),
+            replaced,
+            committed: false,
+        })
+    }
+
+    /// Where to write the files.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Moves the finished folder to its final name (replacing an old one as a whole).
+    pub fn commit(mut self) -> Result<()> {
+        let out = self.out.clone();
+        let io = |p: &Path| {
+            let p = p.to_path_buf();
+            move |e| Error::io(p, e)
+        };
+        if let Some(old) = self.replaced.clone() {
+            std::fs::rename(&out, &old).map_err(io(&out))?;
+            std::fs::rename(&self.path, &out).map_err(io(&out))?;
+            self.committed = true;
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        } else {
+            if out.exists() {
+                std::fs::remove_dir(&out).map_err(io(&out))?;
+            }
+            std::fs::rename(&self.path, &out).map_err(io(&out))?;
+            self.committed = true;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for StagedDir {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -70,5 +165,30 @@ mod tests {
         let p = dir.path().join("missing-dir").join("a.json");
         let e = write_atomic(&p, b"x").unwrap_err().to_string();
         assert!(e.contains("missing-dir"), "{e}");
+    }
+
+    #[test]
+    fn staged_dir_refuses_replaces_and_cleans_up() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("ckpt");
+        // Dropped without commit: nothing under the final name, no staging left.
+        let s = StagedDir::begin(&out, false, "t").unwrap();
+        std::fs::write(s.path().join("a"), b"1").unwrap();
+        drop(s);
+        assert!(!out.exists());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        let s = StagedDir::begin(&out, false, "t").unwrap();
+        std::fs::write(s.path().join("a"), b"1").unwrap();
+        s.commit().unwrap();
+        assert_eq!(std::fs::read(out.join("a")).unwrap(), b"1");
+        let e = StagedDir::begin(&out, false, "t").err().unwrap();
+        assert!(matches!(e, Error::NotEmpty(_)), "{e}");
+        let s = StagedDir::begin(&out, true, "t").unwrap();
+        std::fs::write(s.path().join("b"), b"2").unwrap();
+        s.commit().unwrap();
+        // Replaced as a whole: the old file is gone.
+        assert!(!out.join("a").exists());
+        assert_eq!(std::fs::read(out.join("b")).unwrap(), b"2");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 }

@@ -74,6 +74,24 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
         &ProgressBar::hidden(),
     )
     .unwrap();
+    // A Q4_K_M vision projector too (`--mmproj-quant q4_k_m`), under its own name.
+    let q4_mmproj = export(
+        &ExportOptions {
+            name: Some("tiny-mm4".into()),
+            mmproj_quant: Some(Quant::Q4KM),
+            ..opts(Quant::Q4KM)
+        },
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    let mm_types: Vec<&str> = q4_mmproj
+        .manifest
+        .mmproj
+        .tensors
+        .iter()
+        .map(|r| r.ggml_type.as_str())
+        .collect();
+    assert!(mm_types.contains(&"Q4K"), "{mm_types:?}");
     let types = |pred: &dyn Fn(&str) -> bool| -> Vec<String> {
         let t = &q4.manifest.text.tensors;
         t.iter()
@@ -120,7 +138,7 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
     let mtmd_prompt = enc.prompt.replacen(&block, marker, 1);
     assert_ne!(mtmd_prompt, enc.prompt, "the image block is in the prompt");
 
-    for (files, check_logits) in [(&f32_files, true), (&q4, false)] {
+    for (files, check_logits) in [(&f32_files, true), (&q4, false), (&q4_mmproj, false)] {
         let model = LlamaModel::load_from_file(&backend, &files.text, &LlamaModelParams::default())
             .unwrap();
         let mut ctx = model

@@ -3,59 +3,12 @@
 //! fixtures' square frame. The reverse direction (PEFT loads what litevla writes) needs torch
 //! and runs only with LITEVLA_PYTHON_TESTS=1.
 
-use candle_core::{DType, Device, Tensor};
+mod common;
+
+use candle_core::{Device, Tensor};
+use common::model::{fixtures, load, max_diff, tail_logits, tiny};
 use litevla::model::lora::{LoraAdapter, LoraConfig, TargetModules};
-use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
-use litevla::model::{LoadedModel, Mode};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
-}
-
-fn load(path: &Path) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
-}
-
-fn tiny(tmp: &Path) -> (PathBuf, LoadedModel) {
-    let dir = tmp.join("tiny");
-    let bar = indicatif::ProgressBar::hidden();
-    write_scaffold(Preset::Tiny, &dir, 0, WeightDtype::F32, &bar, false).unwrap();
-    let lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
-    (dir, lm)
-}
-
-/// Logits of the last `n` positions of the square fixture frame.
-fn tail_logits(lm: &LoadedModel, n: usize) -> Tensor {
-    let r = load(&fixtures().join("model/square.safetensors"));
-    let ids = r["input_ids"]
-        .to_dtype(DType::U32)
-        .unwrap()
-        .unsqueeze(0)
-        .unwrap();
-    let feats = lm
-        .model
-        .image_features(&r["pixel_values"], Mode::Infer)
-        .unwrap();
-    let mut cache = lm.model.text.new_cache();
-    let h = lm
-        .model
-        .forward(&ids, Some(&feats), &mut cache, Mode::Infer)
-        .unwrap()
-        .squeeze(0)
-        .unwrap();
-    let t = h.dim(0).unwrap();
-    lm.model
-        .text
-        .logits(&h.narrow(0, t - n, n).unwrap())
-        .unwrap()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    litevla::model::vision::max_abs_diff(a, b).unwrap()
-}
 
 fn check_peft_adapter(name: &str, modules: usize) {
     let tmp = tempfile::tempdir().unwrap();

@@ -14,6 +14,8 @@ mod scaffold;
 
 mod export;
 
+mod merge;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "litevla",
@@ -41,6 +43,8 @@ pub enum Command {
     Data(data::DataArgs),
     /// LoRA fine-tuning from a recipe (action-token NLL, frozen vision, resumable).
     FineTune(fine_tune::FineTuneArgs),
+    /// Fold a LoRA adapter into its base: an HF-layout checkpoint with merged FP32 weights.
+    Merge(merge::MergeArgs),
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
 }
@@ -66,6 +70,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Scaffold(args) => scaffold::run(args),
         Command::Data(a) => data::run(a),
         Command::FineTune(a) => fine_tune::run(a),
+        Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),
     }
 }

@@ -5,6 +5,7 @@ pub mod generate;
 pub mod hub;
 pub mod image;
 pub mod lora;
+pub mod merge;
 pub mod ops;
 pub mod policy;
 pub mod processor;

@@ -22,7 +22,7 @@ use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use std::borrow::Cow;
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The checkpoints `litevla scaffold` can make.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -630,25 +630,6 @@ fn write_json(dir: &Path, name: &str, value: &Value) -> Result<()> {
     write_text(dir, name, &(text + "\n"))
 }
 
-/// A staging directory beside the target, removed unless committed.
-struct Staging {
-    path: PathBuf,
-    committed: bool,
-}
-
-impl Drop for Staging {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = std::fs::remove_dir_all(&self.path);
-        }
-    }
-}
-
-fn is_empty_dir(path: &Path) -> Result<bool> {
-    let mut entries = std::fs::read_dir(path).map_err(|e| Error::io(path, e))?;
-    Ok(entries.next().is_none())
-}
-
 /// Write a random-init checkpoint of `preset` into `out_dir`, atomically: everything goes to a
 /// staging directory beside it that is renamed into place at the end. An existing non-empty
 /// `out_dir` is refused unless `force`, in which case it is replaced as a whole.
@@ -660,42 +641,8 @@ pub fn write_scaffold(
     progress: &ProgressBar,
     force: bool,
 ) -> Result<()> {
-    let name = out_dir
-        .file_name()
-        .ok_or_else(|| {
-            Error::Invalid(format!(
-                "{}: the output must name a directory",
-                out_dir.display()
-            ))
-        })?
-        .to_string_lossy()
-        .into_owned();
-    let exists = out_dir.exists();
-    if exists && !out_dir.is_dir() {
-        return Err(Error::Invalid(format!(
-            "{} exists and is not a directory",
-            out_dir.display()
-        )));
-    }
-    let replace = exists && !is_empty_dir(out_dir)?;
-    if replace && !force {
-        return Err(Error::NotEmpty(out_dir.to_path_buf()));
-    }
-    let parent = match out_dir.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
-    let pid = std::process::id();
-    let mut staging = Staging {
-        path: parent.join(format!(".{name}.scaffold-{pid}")),
-        committed: false,
-    };
-    if staging.path.exists() {
-        std::fs::remove_dir_all(&staging.path).map_err(|e| Error::io(&staging.path, e))?;
-    }
-    std::fs::create_dir(&staging.path).map_err(|e| Error::io(&staging.path, e))?;
-    let dir = staging.path.as_path();
+    let staging = crate::fsutil::StagedDir::begin(out_dir, force, "scaffold")?;
+    let dir = staging.path();
 
     let mut cfg = preset.config();
     cfg.torch_dtype = Some(dtype.torch_name().into());
@@ -738,24 +685,7 @@ pub fn write_scaffold(
     std::fs::set_permissions(&weights, mode).map_err(|e| Error::io(&weights, e))?;
 
     progress.set_message("moving into place");
-    let io = |p: &Path| {
-        let p = p.to_path_buf();
-        move |e| Error::io(p, e)
-    };
-    if replace {
-        let old = parent.join(format!(".{name}.replaced-{pid}"));
-        std::fs::rename(out_dir, &old).map_err(io(out_dir))?;
-        std::fs::rename(dir, out_dir).map_err(io(out_dir))?;
-        staging.committed = true;
-        std::fs::remove_dir_all(&old).map_err(io(&old))?;
-    } else {
-        if exists {
-            std::fs::remove_dir(out_dir).map_err(io(out_dir))?;
-        }
-        std::fs::rename(dir, out_dir).map_err(io(out_dir))?;
-        staging.committed = true;
-    }
-    Ok(())
+    staging.commit()
 }
 
 #[cfg(test)]

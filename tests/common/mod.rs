@@ -1,5 +1,7 @@
-//! Helpers shared by the dataset integration tests.
+//! Helpers shared by the integration tests (datasets here, models in [`model`]).
 #![allow(dead_code)] // each test crate uses a different subset
+
+pub mod model;
 
 use image::{Rgb, RgbImage};
 use litevla::action::{Action, Interval};

@@ -1,0 +1,63 @@
+//! Model helpers: the tiny scaffold and logits on the committed fixture frames
+//! (tests/fixtures/model, made by make_model_fixtures.py).
+
+use candle_core::{DType, Device, Tensor};
+use indicatif::ProgressBar;
+use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
+use litevla::model::{LoadedModel, Mode};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+pub fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+pub fn load(path: &Path) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+}
+
+/// The tiny scaffold (seed 0, the fixtures' checkpoint) in `tmp/tiny`, loaded.
+pub fn tiny(tmp: &Path) -> (PathBuf, LoadedModel) {
+    tiny_with(tmp, WeightDtype::F32)
+}
+
+pub fn tiny_with(tmp: &Path, dtype: WeightDtype) -> (PathBuf, LoadedModel) {
+    let dir = tmp.join("tiny");
+    write_scaffold(Preset::Tiny, &dir, 0, dtype, &ProgressBar::hidden(), false).unwrap();
+    let lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
+    (dir, lm)
+}
+
+/// Logits at every position of fixture frame `name` (`square`, `wide`): (seq, vocab).
+pub fn frame_logits(lm: &LoadedModel, name: &str) -> Tensor {
+    let r = load(&fixtures().join(format!("model/{name}.safetensors")));
+    let ids = r["input_ids"]
+        .to_dtype(DType::U32)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
+    let feats = lm
+        .model
+        .image_features(&r["pixel_values"], Mode::Infer)
+        .unwrap();
+    let mut cache = lm.model.text.new_cache();
+    let h = lm
+        .model
+        .forward(&ids, Some(&feats), &mut cache, Mode::Infer)
+        .unwrap()
+        .squeeze(0)
+        .unwrap();
+    lm.model.text.logits(&h).unwrap()
+}
+
+/// Logits of the last `n` positions of the square fixture frame.
+pub fn tail_logits(lm: &LoadedModel, n: usize) -> Tensor {
+    let l = frame_logits(lm, "square");
+    let t = l.dim(0).unwrap();
+    l.narrow(0, t - n, n).unwrap()
+}
+
+pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    litevla::model::vision::max_abs_diff(a, b).unwrap()
+}
