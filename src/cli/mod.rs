@@ -16,6 +16,8 @@ mod export;
 
 mod merge;
 
+mod bench;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "litevla",
@@ -45,6 +47,9 @@ pub enum Command {
     FineTune(fine_tune::FineTuneArgs),
     /// Fold a LoRA adapter into its base: an HF-layout checkpoint with merged FP32 weights.
     Merge(merge::MergeArgs),
+    /// Measured speed: `bench train` (fine-tune step vs PyTorch + PEFT).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
 }
@@ -72,5 +77,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::FineTune(a) => fine_tune::run(a),
         Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),
+        Command::Bench(c) => bench::run(c),
     }
 }

@@ -20,12 +20,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// One supervised frame: prompt ids + target ids, and its image features.
-struct Example {
-    ids: Vec<u32>,
-    n_prompt: usize,
-    n_target: usize,
-    features: Tensor,
-    action: Action,
+pub(crate) struct Example {
+    pub(crate) ids: Vec<u32>,
+    pub(crate) n_prompt: usize,
+    pub(crate) n_target: usize,
+    pub(crate) features: Tensor,
+    pub(crate) action: Action,
 }
 
 /// Validation metrics, with the best constant-action baseline beside them.
@@ -369,7 +369,11 @@ fn target_logits(
 }
 
 /// Mean NLL over the batch's target tokens.
-fn batch_loss(lm: &LoadedModel, batch: &[&Example], run_connector: bool) -> Result<Tensor> {
+pub(crate) fn batch_loss(
+    lm: &LoadedModel,
+    batch: &[&Example],
+    run_connector: bool,
+) -> Result<Tensor> {
     let mut total: Option<Tensor> = None;
     for ex in batch {
         let logits = target_logits(lm, ex, Mode::Train, run_connector)?;
@@ -383,7 +387,7 @@ fn batch_loss(lm: &LoadedModel, batch: &[&Example], run_connector: bool) -> Resu
     Ok((total.expect("non-empty batch") / batch.len() as f64)?)
 }
 
-fn clip(grads: &mut [Tensor], max_norm: f64) -> Result<()> {
+pub(crate) fn clip(grads: &mut [Tensor], max_norm: f64) -> Result<()> {
     if max_norm <= 0.0 {
         return Ok(());
     }

@@ -1,0 +1,305 @@
+//! `litevla bench train`: the fine-tune step on one frame, timed, beside the same step in
+//! PyTorch + PEFT (scripts/bench_train_torch.py) on the same checkpoint, sequence, LoRA
+//! setting and thread count. The step is the trainer's own (`batch_loss`, backward, `clip`,
+//! AdamW) on cached frozen-vision features; the features are computed once, untimed, on both
+//! sides.
+
+use super::optim::AdamW;
+use super::recipe::Recipe;
+use super::trainer::{batch_loss, clip, Example};
+use crate::action::{Action, ActionContract, Interval};
+use crate::model::lora::{LoraAdapter, LoraConfig, TargetModules};
+use crate::model::{ops, LoadedModel, Mode};
+use crate::{Error, Result};
+use candle_core::{Device, Tensor};
+use indicatif::ProgressBar;
+use serde::Serialize;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The paper's setting (r=8, alpha=8 on the 7 text projections, AdamW), the bench's default.
+pub const PAPER_RECIPE: &str = include_str!("../../recipes/smolvlm-256m-lora.toml");
+
+#[derive(Debug, Clone)]
+pub struct BenchTrainOptions {
+    pub model: String,
+    /// Recipe text whose `lora` and `optimizer` sections define the step.
+    pub recipe: String,
+    pub recipe_origin: String,
+    pub steps: usize,
+    pub warmup: usize,
+    /// Also time candle's composed matmul for frozen weights (the pre-`FrozenMatmul` step).
+    pub compare_composed: bool,
+    /// Python with torch + transformers + peft; runs the PyTorch step when given.
+    pub python: Option<PathBuf>,
+    pub script: PathBuf,
+    /// Folder for the step inputs handed to the script.
+    pub work_dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTiming {
+    pub engine: String,
+    pub step_seconds: Vec<f64>,
+    pub median_s: f64,
+    pub peak_rss_bytes: Option<u64>,
+    /// Loss of the first step: B starts at zero, so it is the base model's loss and must agree
+    /// across engines (the check that both run the same sequence).
+    pub first_loss: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchTrainReport {
+    pub threads: usize,
+    pub seq_len: usize,
+    pub n_target: usize,
+    pub lora_params: usize,
+    pub litevla: StepTiming,
+    pub litevla_composed: Option<StepTiming>,
+    pub torch: Option<serde_json::Value>,
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let n = s.len();
+    if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        (s[n / 2 - 1] + s[n / 2]) / 2.0
+    }
+}
+
+/// Peak resident set size of this process (`VmHWM`), in bytes.
+pub fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// Resets the peak (Linux `clear_refs` value 5), so each phase reports its own.
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// A frame with structure at every scale, so the tower's features are not degenerate.
+fn frame(size: u32) -> image::RgbImage {
+    image::RgbImage::from_fn(size, size, |x, y| {
+        image::Rgb([
+            (x * 7 % 256) as u8,
+            (y * 5 % 256) as u8,
+            ((x + y) * 3 % 256) as u8,
+        ])
+    })
+}
+
+pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<BenchTrainReport> {
+    if opts.steps == 0 {
+        return Err(Error::Invalid(
+            "bench train: --steps must be at least 1".into(),
+        ));
+    }
+    let recipe = Recipe::parse(&opts.recipe, &opts.recipe_origin, &[])?;
+    let dev = Device::Cpu;
+    let mut lm = LoadedModel::load(&opts.model, &dev)?;
+    let img = frame(lm.processor.tile_size() as u32);
+    let instruction = "drive to the red cube";
+    let enc = lm.processor.encode(&img, instruction)?;
+    let limits = [Interval::new(-0.5, 0.5), Interval::new(-1.0, 1.0)];
+    let contract = ActionContract::build(
+        lm.processor.tokenizer(),
+        &recipe.codec,
+        limits,
+        Some(limits),
+    )?;
+    let target = contract.codec()?.encode(Action::from_array([0.2, -0.3]));
+    let features = lm.model.frame_features(&enc.pixels, Mode::Infer)?.detach();
+    let n_prompt = enc.input_ids.len();
+    let mut ids = enc.input_ids.clone();
+    ids.extend(&target);
+    let ex = Example {
+        ids: ids.clone(),
+        n_prompt,
+        n_target: target.len(),
+        features,
+        action: Action::from_array([0.2, -0.3]),
+    };
+    let targets: TargetModules = recipe.lora.target_modules()?;
+    let lcfg = LoraConfig {
+        r: recipe.lora.r,
+        alpha: recipe.lora.alpha,
+        dropout: recipe.lora.dropout,
+        targets: targets.clone(),
+        base_model: opts.model.clone(),
+        use_rslora: false,
+    };
+
+    progress.set_length(((opts.warmup + opts.steps) * (1 + opts.compare_composed as usize)) as u64);
+    let run = |composed: bool, lm: &mut LoadedModel| -> Result<(StepTiming, usize)> {
+        ops::set_frozen_matmul(!composed);
+        reset_peak_rss();
+        let adapter = LoraAdapter::init(&mut lm.model, lcfg.clone(), recipe.seed)?;
+        let vars = adapter.vars();
+        let mut opt = AdamW::new(&vars)?;
+        let mut times = Vec::new();
+        let mut first_loss = f64::NAN;
+        for i in 0..opts.warmup + opts.steps {
+            adapter.train(i as u64);
+            let t0 = Instant::now();
+            let loss = batch_loss(lm, &[&ex], false)?;
+            let grads = loss.backward()?;
+            let mut g: Vec<Tensor> = vars
+                .iter()
+                .map(|v| {
+                    grads.get(v.as_tensor()).cloned().ok_or_else(|| {
+                        Error::Invalid("bench train: a LoRA parameter got no gradient".into())
+                    })
+                })
+                .collect::<Result<_>>()?;
+            clip(&mut g, recipe.optimizer.max_grad_norm)?;
+            opt.step(&vars, &g, recipe.optimizer.lr, &recipe.optimizer)?;
+            let loss = loss.to_scalar::<f32>()? as f64;
+            let dt = t0.elapsed().as_secs_f64();
+            if i == 0 {
+                first_loss = loss;
+            }
+            if i >= opts.warmup {
+                times.push(dt);
+            }
+            progress.inc(1);
+        }
+        ops::set_frozen_matmul(true);
+        let engine = if composed {
+            "litevla (composed matmul for frozen weights)"
+        } else {
+            "litevla"
+        };
+        let timing = StepTiming {
+            engine: engine.into(),
+            median_s: median(&times),
+            step_seconds: times,
+            peak_rss_bytes: peak_rss(),
+            first_loss,
+        };
+        Ok((timing, adapter.num_params()))
+    };
+    progress.set_message("litevla");
+    let (litevla, lora_params) = run(false, &mut lm)?;
+    let litevla_composed = if opts.compare_composed {
+        progress.set_message("litevla composed");
+        Some(run(true, &mut lm)?.0)
+    } else {
+        None
+    };
+    let threads = candle_core::utils::get_num_threads();
+    let torch = match &opts.python {
+        None => None,
+        Some(py) => {
+            progress.set_message("pytorch");
+            let pixels = enc.pixels.tensor.clone();
+            drop(lm);
+            Some(run_torch(
+                opts, py, &ids, &pixels, n_prompt, &recipe, &targets, threads,
+            )?)
+        }
+    };
+    Ok(BenchTrainReport {
+        threads,
+        seq_len: ids.len(),
+        n_target: target.len(),
+        lora_params,
+        litevla,
+        litevla_composed,
+        torch,
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_torch(
+    opts: &BenchTrainOptions,
+    python: &Path,
+    ids: &[u32],
+    pixels: &Tensor,
+    n_prompt: usize,
+    recipe: &Recipe,
+    targets: &TargetModules,
+    threads: usize,
+) -> Result<serde_json::Value> {
+    std::fs::create_dir_all(&opts.work_dir).map_err(|e| Error::io(&opts.work_dir, e))?;
+    let inputs = opts.work_dir.join("step.safetensors");
+    let ids_t = Tensor::new(
+        ids.iter().map(|&i| i as i64).collect::<Vec<_>>(),
+        &Device::Cpu,
+    )?;
+    crate::fsutil::save_safetensors_atomic(
+        &HashMap::from([
+            ("input_ids".to_string(), ids_t),
+            ("pixel_values".to_string(), pixels.clone()),
+        ]),
+        &inputs,
+    )?;
+    let o = &recipe.optimizer;
+    let settings = serde_json::json!({
+        "n_prompt": n_prompt,
+        "r": recipe.lora.r,
+        "alpha": recipe.lora.alpha,
+        "dropout": recipe.lora.dropout,
+        "target_modules": targets,
+        "lr": o.lr, "beta1": o.beta1, "beta2": o.beta2, "eps": o.eps,
+        "weight_decay": o.weight_decay, "max_grad_norm": o.max_grad_norm,
+    });
+    let settings_path = opts.work_dir.join("step.json");
+    crate::fsutil::write_atomic(&settings_path, settings.to_string().as_bytes())?;
+    let files = crate::model::hub::resolve(&opts.model)?;
+    let out = std::process::Command::new(python)
+        .arg(&opts.script)
+        .arg("--checkpoint")
+        .arg(&files.dir)
+        .arg("--inputs")
+        .arg(&inputs)
+        .arg("--settings")
+        .arg(&settings_path)
+        .args(["--threads", &threads.to_string()])
+        .args(["--steps", &opts.steps.to_string()])
+        .args(["--warmup", &opts.warmup.to_string()])
+        .output()
+        .map_err(|e| Error::io(python, e))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    if !out.status.success() {
+        return Err(Error::Invalid(format!(
+            "{} {} failed ({}): {}",
+            python.display(),
+            opts.script.display(),
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        )));
+    }
+    let line = stdout.lines().last().unwrap_or_default();
+    serde_json::from_str(line).map_err(|e| {
+        Error::Invalid(format!(
+            "{}: last output line is not JSON ({e}): {line}",
+            opts.script.display()
+        ))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_of_odd_and_even_counts() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+    }
+
+    #[test]
+    fn peak_rss_is_read_from_proc() {
+        let before = peak_rss().expect("VmHWM on Linux");
+        let big = vec![1u8; 64 << 20];
+        std::hint::black_box(&big);
+        assert!(peak_rss().unwrap() >= before.max(64 << 20));
+    }
+}

@@ -1,0 +1,80 @@
+//! `litevla bench train` on the tiny scaffold: it runs, the frozen-matmul and composed steps
+//! compute the same loss, and (opt-in, LITEVLA_PYTHON_TESTS=1: needs torch + peft) the
+//! PyTorch script runs the same sequence, so its first loss (B = 0: the base model's loss)
+//! matches litevla's.
+
+use indicatif::ProgressBar;
+use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
+
+#[test]
+fn bench_train_runs_and_engines_agree_on_the_first_loss() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = tmp.path().join("tiny");
+    write_scaffold(
+        Preset::Tiny,
+        &model,
+        0,
+        WeightDtype::F32,
+        &ProgressBar::hidden(),
+        false,
+    )
+    .unwrap();
+    let json = tmp.path().join("bench.json");
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"));
+    cmd.args([
+        "bench",
+        "train",
+        "--steps",
+        "2",
+        "--warmup",
+        "1",
+        "--compare-composed",
+    ])
+    .arg("--model")
+    .arg(&model)
+    .arg("--json")
+    .arg(&json)
+    .arg("--script")
+    .arg(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scripts/bench_train_torch.py"
+    ));
+    let python = std::env::var("LITEVLA_PYTHON_TESTS").as_deref() == Ok("1");
+    if python {
+        let py = std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
+            format!(
+                "{}/.cache/litevla-py/bin/python",
+                std::env::var("HOME").unwrap()
+            )
+        });
+        cmd.arg("--python").arg(py);
+    } else {
+        eprintln!(
+            "PyTorch side skipped: set LITEVLA_PYTHON_TESTS=1 (needs torch, transformers, peft)"
+        );
+    }
+    let o = cmd.output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(stdout.contains("median"), "{stdout}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let first = |t: &serde_json::Value| t["first_loss"].as_f64().unwrap();
+    let ours = first(&r["litevla"]);
+    assert!(ours.is_finite() && ours > 0.0);
+    // Bit-identical forward: the same loss with and without the frozen-matmul op.
+    assert_eq!(ours, first(&r["litevla_composed"]));
+    assert_eq!(r["litevla"]["step_seconds"].as_array().unwrap().len(), 2);
+    assert!(r["litevla"]["peak_rss_bytes"].as_u64().unwrap() > 0);
+    if python {
+        let theirs = first(&r["torch"]);
+        assert!(
+            (ours - theirs).abs() < 1e-4,
+            "litevla {ours} vs torch {theirs}"
+        );
+    }
+}
