@@ -3,22 +3,12 @@
 //! PyTorch script runs the same sequence, so its first loss (B = 0: the base model's loss)
 //! matches litevla's.
 
-use indicatif::ProgressBar;
-use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
+mod common;
 
 #[test]
 fn bench_train_runs_and_engines_agree_on_the_first_loss() {
     let tmp = tempfile::tempdir().unwrap();
-    let model = tmp.path().join("tiny");
-    write_scaffold(
-        Preset::Tiny,
-        &model,
-        0,
-        WeightDtype::F32,
-        &ProgressBar::hidden(),
-        false,
-    )
-    .unwrap();
+    let (model, _) = common::model::tiny(tmp.path());
     let json = tmp.path().join("bench.json");
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"));
     cmd.args([

@@ -21,17 +21,6 @@ use llama_cpp_2::token::LlamaToken;
 use std::ffi::CString;
 use std::num::NonZeroU32;
 
-/// A frame with structure (so vision features differ per patch) at the tile size.
-fn frame(size: u32) -> image::RgbImage {
-    image::RgbImage::from_fn(size, size, |x, y| {
-        image::Rgb([
-            (x * 7 % 256) as u8,
-            (y * 5 % 256) as u8,
-            ((x + y) * 3 % 256) as u8,
-        ])
-    })
-}
-
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter()
@@ -111,7 +100,7 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
 
     // candle reference.
     let candle = LoadedModel::load(model_dir.to_str().unwrap(), &Device::Cpu).unwrap();
-    let img = frame(candle.processor.tile_size() as u32);
+    let img = litevla::model::image::pattern_frame(candle.processor.tile_size() as u32);
     let instruction = "Drive to the red cube.";
     let enc = candle.processor.encode(&img, instruction).unwrap();
     let feats = candle

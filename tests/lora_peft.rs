@@ -5,8 +5,7 @@
 
 mod common;
 
-use candle_core::{Device, Tensor};
-use common::model::{fixtures, load, max_diff, tail_logits, tiny};
+use common::model::{fixtures, load, max_diff, set_b_pattern, tail_logits, tiny};
 use litevla::model::lora::{LoraAdapter, LoraConfig, TargetModules};
 use std::collections::HashMap;
 
@@ -65,16 +64,7 @@ fn peft_loads_a_litevla_adapter() {
         use_rslora: false,
     };
     let adapter = LoraAdapter::init(&mut lm.model, config, 11).unwrap();
-    // Non-zero B from a fixed pattern, so the adapter changes the logits.
-    for (i, p) in adapter.params.iter().enumerate() {
-        let n = p.b.elem_count();
-        let v = (Tensor::arange(0f32, n as f32, &Device::Cpu).unwrap() * (0.7 + i as f64))
-            .unwrap()
-            .sin()
-            .unwrap()
-            * 0.1;
-        p.b.set(&v.unwrap().reshape(p.b.shape()).unwrap()).unwrap();
-    }
+    set_b_pattern(&adapter, 0.7, 0.1);
     let out = tmp.path().join("adapter");
     adapter.save(&out).unwrap();
     let logits = tail_logits(&lm, 16);

@@ -5,7 +5,9 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor};
-use common::model::{fixtures, frame_logits, load, max_diff, tail_logits, tiny, tiny_with};
+use common::model::{
+    fixtures, frame_logits, load, max_diff, set_b_pattern, tail_logits, tiny, tiny_with,
+};
 use indicatif::ProgressBar;
 use litevla::action::contract::{ActionContract, CodecRequest, Interval, CONTRACT_FILE};
 use litevla::export::{export, ExportOptions, Quant};
@@ -51,15 +53,7 @@ fn trained_adapter(
         use_rslora,
     };
     let adapter = LoraAdapter::init(&mut lm.model, config, 5).unwrap();
-    for (i, p) in adapter.params.iter().enumerate() {
-        let n = p.b.elem_count();
-        let v = (Tensor::arange(0f32, n as f32, &Device::Cpu).unwrap() * (0.3 + i as f64))
-            .unwrap()
-            .sin()
-            .unwrap()
-            * 0.05;
-        p.b.set(&v.unwrap().reshape(p.b.shape()).unwrap()).unwrap();
-    }
+    set_b_pattern(&adapter, 0.3, 0.05);
     let dir = run.join("adapter");
     adapter.save(&dir).unwrap();
     let limits = [Interval::new(-0.5, 0.5), Interval::new(-1.0, 1.0)];

@@ -303,6 +303,17 @@ impl ActionContract {
         Self::from_json(&text, &path.display().to_string())
     }
 
+    /// Loads `path` and checks its token ids against the checkpoint tokenizer at `tokenizer`.
+    pub fn load_for_tokenizer(path: &Path, tokenizer: &Path) -> Result<Self> {
+        let c = Self::load(path)?;
+        let tok = tokenizers::Tokenizer::from_file(tokenizer).map_err(|e| Error::Tokenizer {
+            path: tokenizer.display().to_string(),
+            msg: e.to_string(),
+        })?;
+        c.verify_vocab(&tok)?;
+        Ok(c)
+    }
+
     pub fn save(&self, path: &Path) -> Result<()> {
         crate::fsutil::write_atomic(path, self.to_json().as_bytes())
     }

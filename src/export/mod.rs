@@ -215,20 +215,10 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         let p = dir.join(CONTRACT_FILE);
         p.is_file().then_some(p)
     });
-    let contract = match &contract_path {
-        Some(p) => {
-            let c = ActionContract::load(p)?;
-            let tok = tokenizers::Tokenizer::from_file(&files.tokenizer).map_err(|e| {
-                Error::Tokenizer {
-                    path: files.tokenizer.display().to_string(),
-                    msg: e.to_string(),
-                }
-            })?;
-            c.verify_vocab(&tok)?;
-            Some(c)
-        }
-        None => None,
-    };
+    let contract = contract_path
+        .as_ref()
+        .map(|p| ActionContract::load_for_tokenizer(p, &files.tokenizer))
+        .transpose()?;
 
     // SAFETY: read-only maps; litevla never writes a checkpoint in place.
     let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files.weights) }

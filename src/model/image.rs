@@ -283,6 +283,18 @@ fn push_tile_chw(
 
 /// Load a PNG or JPEG frame as 8-bit RGB. Alpha is composited over white exactly as HF's
 /// `convert_to_rgb` does (Pillow's `alpha_composite` on a white RGBA background).
+/// A synthetic frame with structure at every scale (so vision features differ per patch), for
+/// benches and tests that need a frame but no dataset.
+pub fn pattern_frame(size: u32) -> RgbImage {
+    RgbImage::from_fn(size, size, |x, y| {
+        image::Rgb([
+            (x * 7 % 256) as u8,
+            (y * 5 % 256) as u8,
+            ((x + y) * 3 % 256) as u8,
+        ])
+    })
+}
+
 pub fn load_frame(path: &Path) -> Result<RgbImage> {
     let bad = |msg: String| Error::Image {
         path: path.display().to_string(),

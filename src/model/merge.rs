@@ -88,20 +88,10 @@ pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport>
             )))
         }
     };
-    let contract = match &contract_path {
-        Some(p) => {
-            let c = ActionContract::load(p)?;
-            let tok = tokenizers::Tokenizer::from_file(&files.tokenizer).map_err(|e| {
-                Error::Tokenizer {
-                    path: files.tokenizer.display().to_string(),
-                    msg: e.to_string(),
-                }
-            })?;
-            c.verify_vocab(&tok)?;
-            Some(c)
-        }
-        None => None,
-    };
+    let contract = contract_path
+        .as_ref()
+        .map(|p| ActionContract::load_for_tokenizer(p, &files.tokenizer))
+        .transpose()?;
 
     // Loading the adapter onto the base model checks it as fine-tune and infer do: PEFT
     // options, a tensor for every targeted module, shapes, no tensor without a module.

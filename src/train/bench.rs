@@ -84,17 +84,6 @@ fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
-/// A frame with structure at every scale, so the tower's features are not degenerate.
-fn frame(size: u32) -> image::RgbImage {
-    image::RgbImage::from_fn(size, size, |x, y| {
-        image::Rgb([
-            (x * 7 % 256) as u8,
-            (y * 5 % 256) as u8,
-            ((x + y) * 3 % 256) as u8,
-        ])
-    })
-}
-
 pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<BenchTrainReport> {
     if opts.steps == 0 {
         return Err(Error::Invalid(
@@ -104,7 +93,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
     let recipe = Recipe::parse(&opts.recipe, &opts.recipe_origin, &[])?;
     let dev = Device::Cpu;
     let mut lm = LoadedModel::load(&opts.model, &dev)?;
-    let img = frame(lm.processor.tile_size() as u32);
+    let img = crate::model::image::pattern_frame(lm.processor.tile_size() as u32);
     let instruction = "drive to the red cube";
     let enc = lm.processor.encode(&img, instruction)?;
     let limits = [Interval::new(-0.5, 0.5), Interval::new(-1.0, 1.0)];

@@ -3,6 +3,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use indicatif::ProgressBar;
+use litevla::model::lora::LoraAdapter;
 use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use litevla::model::{LoadedModel, Mode};
 use std::collections::HashMap;
@@ -60,4 +61,18 @@ pub fn tail_logits(lm: &LoadedModel, n: usize) -> Tensor {
 pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims());
     litevla::model::vision::max_abs_diff(a, b).unwrap()
+}
+
+/// Sets every B factor to a fixed non-zero pattern (PEFT's init has B = 0, which would make the
+/// adapter a no-op); `freq` varies it between adapters.
+pub fn set_b_pattern(adapter: &LoraAdapter, freq: f64, amplitude: f64) {
+    for (i, p) in adapter.params.iter().enumerate() {
+        let n = p.b.elem_count();
+        let v = (Tensor::arange(0f32, n as f32, &Device::Cpu).unwrap() * (freq + i as f64))
+            .unwrap()
+            .sin()
+            .unwrap()
+            * amplitude;
+        p.b.set(&v.unwrap().reshape(p.b.shape()).unwrap()).unwrap();
+    }
 }
