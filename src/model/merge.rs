@@ -93,6 +93,9 @@ pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport>
         .map(|p| ActionContract::load_for_tokenizer(p, &files.tokenizer))
         .transpose()?;
 
+    // An existing output is refused before any heavy work.
+    let staging = crate::fsutil::StagedDir::begin(&opts.out, opts.force, "merge")?;
+
     // Loading the adapter onto the base model checks it as fine-tune and infer do: PEFT
     // options, a tensor for every targeted module, shapes, no tensor without a module.
     progress.set_message("loading base and adapter");
@@ -150,7 +153,6 @@ pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport>
     }
 
     progress.set_message("writing");
-    let staging = crate::fsutil::StagedDir::begin(&opts.out, opts.force, "merge")?;
     let dir = staging.path();
     let weights = dir.join("model.safetensors");
     candle_core::safetensors::save(&out, &weights).map_err(|e| Error::Weights {
