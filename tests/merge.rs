@@ -227,6 +227,32 @@ fn peft_adapter_merges_to_peft_logits() {
     eprintln!("merged PEFT adapter: {d_peft:e} to PEFT's logits, {d_adapter:e} to litevla's adapter model");
     assert!(d_peft < 1e-4, "{d_peft}");
     assert!(d_adapter < 1e-5, "{d_adapter}");
+
+    // transformers itself loads the merged folder (opt-in: needs torch).
+    if std::env::var("LITEVLA_PYTHON_TESTS").as_deref() != Ok("1") {
+        eprintln!("transformers check skipped: set LITEVLA_PYTHON_TESTS=1");
+        return;
+    }
+    let python = std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
+        format!(
+            "{}/.cache/litevla-py/bin/python",
+            std::env::var("HOME").unwrap()
+        )
+    });
+    let status = std::process::Command::new(python)
+        .arg(fixtures().join("check_merged_transformers.py"))
+        .arg("--merged")
+        .arg(&out)
+        .arg("--adapter-fixture")
+        .arg(&dir)
+        .arg("--inputs")
+        .arg(fixtures().join("model/square.safetensors"))
+        .status()
+        .unwrap();
+    assert!(
+        status.success(),
+        "transformers' logits on the merged folder differ from PEFT's"
+    );
 }
 
 /// A copy of the PEFT fixture adapter with its config and tensors edited.
