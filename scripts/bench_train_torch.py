@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""The fine-tune step of `litevla bench train`, in PyTorch + PEFT, for the same checkpoint,
-sequence, LoRA setting and thread count. `litevla bench train --python PATH` runs this script
+"""The fine-tune step of `litevla bench-train`, in PyTorch + PEFT, for the same checkpoint,
+sequence, LoRA setting and thread count. `litevla bench-train --python PATH` runs this script
 and compares; by hand:
 
     python scripts/bench_train_torch.py --checkpoint DIR --inputs step.safetensors \

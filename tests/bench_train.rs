@@ -1,4 +1,4 @@
-//! `litevla bench train` on the tiny scaffold: it runs, the frozen-matmul and composed steps
+//! `litevla bench-train` on the tiny scaffold: it runs, the frozen-matmul and composed steps
 //! compute the same loss, and (opt-in, LITEVLA_PYTHON_TESTS=1: needs torch + peft) the
 //! PyTorch script runs the same sequence, so its first loss (B = 0: the base model's loss)
 //! matches litevla's.
@@ -12,8 +12,7 @@ fn bench_train_runs_and_engines_agree_on_the_first_loss() {
     let json = tmp.path().join("bench.json");
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"));
     cmd.args([
-        "bench",
-        "train",
+        "bench-train",
         "--steps",
         "2",
         "--warmup",

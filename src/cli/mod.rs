@@ -18,6 +18,8 @@ mod merge;
 
 mod bench;
 
+mod bench_train;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "litevla",
@@ -36,9 +38,9 @@ pub struct Cli {
 pub enum Command {
     /// Run one frame + instruction through the candle model; print tokens, optionally dump tensors.
     Infer(infer::InferArgs),
-    /// Look at the synthetic world and measure the expert.
-    #[command(subcommand)]
-    Sim(sim::SimCommand),
+    /// Closed-loop evaluation of policies in the synthetic world (success against latency);
+    /// `render` and `expert` look at the world itself.
+    Sim(sim::SimArgs),
     /// Write a random-init SmolVLM checkpoint in HF layout (weights, tokenizer, configs).
     Scaffold(scaffold::ScaffoldArgs),
     /// Datasets: check, stats, import.
@@ -47,11 +49,12 @@ pub enum Command {
     FineTune(fine_tune::FineTuneArgs),
     /// Fold a LoRA adapter into its base: an HF-layout checkpoint with merged FP32 weights.
     Merge(merge::MergeArgs),
-    /// Measured speed: `bench train` (fine-tune step vs PyTorch + PEFT).
-    #[command(subcommand)]
-    Bench(bench::BenchCommand),
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
+    /// End-to-end latency of a policy (GGUF pair or checkpoint), with peers; see docs/runtime.md.
+    Bench(bench::BenchArgs),
+    /// Median fine-tune step time and peak RSS (one frame, paper's LoRA) vs PyTorch + PEFT.
+    BenchTrain(bench_train::BenchTrainArgs),
 }
 
 pub fn init_tracing(verbose: u8) {
@@ -77,6 +80,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::FineTune(a) => fine_tune::run(a),
         Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),
-        Command::Bench(c) => bench::run(c),
+        Command::Bench(a) => bench::run(a),
+        Command::BenchTrain(a) => bench_train::run(a),
     }
 }

@@ -74,7 +74,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 
 static FROZEN_MATMUL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
-/// Switches [`FrozenMatmul`] off (candle's composed matmul for every weight), so `bench train`
+/// Switches [`FrozenMatmul`] off (candle's composed matmul for every weight), so `bench-train`
 /// can time the step both ways in one run. On by default.
 pub fn set_frozen_matmul(enabled: bool) {
     FROZEN_MATMUL.store(enabled, std::sync::atomic::Ordering::Relaxed);

@@ -1,4 +1,4 @@
-//! `litevla bench train`: the fine-tune step on one frame, timed, beside the same step in
+//! `litevla bench-train`: the fine-tune step on one frame, timed, beside the same step in
 //! PyTorch + PEFT (scripts/bench_train_torch.py) on the same checkpoint, sequence, LoRA
 //! setting and thread count. The step is the trainer's own (`batch_loss`, backward, `clip`,
 //! AdamW) on cached frozen-vision features; the features are computed once, untimed, on both
@@ -87,7 +87,7 @@ fn reset_peak_rss() {
 pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<BenchTrainReport> {
     if opts.steps == 0 {
         return Err(Error::Invalid(
-            "bench train: --steps must be at least 1".into(),
+            "bench-train: --steps must be at least 1".into(),
         ));
     }
     let recipe = Recipe::parse(&opts.recipe, &opts.recipe_origin, &[])?;
@@ -143,7 +143,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
                 .iter()
                 .map(|v| {
                     grads.get(v.as_tensor()).cloned().ok_or_else(|| {
-                        Error::Invalid("bench train: a LoRA parameter got no gradient".into())
+                        Error::Invalid("bench-train: a LoRA parameter got no gradient".into())
                     })
                 })
                 .collect::<Result<_>>()?;
