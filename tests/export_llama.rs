@@ -20,17 +20,6 @@ use llama_cpp_2::token::LlamaToken;
 use std::ffi::CString;
 use std::num::NonZeroU32;
 
-/// A frame with structure (so vision features differ per patch) at the tile size.
-fn frame(size: u32) -> image::RgbImage {
-    image::RgbImage::from_fn(size, size, |x, y| {
-        image::Rgb([
-            (x * 7 % 256) as u8,
-            (y * 5 % 256) as u8,
-            ((x + y) * 3 % 256) as u8,
-        ])
-    })
-}
-
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter()
@@ -73,6 +62,24 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
         &ProgressBar::hidden(),
     )
     .unwrap();
+    // A Q4_K_M vision projector too (`--mmproj-quant q4_k_m`), under its own name.
+    let q4_mmproj = export(
+        &ExportOptions {
+            name: Some("tiny-mm4".into()),
+            mmproj_quant: Some(Quant::Q4KM),
+            ..opts(Quant::Q4KM)
+        },
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    let mm_types: Vec<&str> = q4_mmproj
+        .manifest
+        .mmproj
+        .tensors
+        .iter()
+        .map(|r| r.ggml_type.as_str())
+        .collect();
+    assert!(mm_types.contains(&"Q4K"), "{mm_types:?}");
     let types = |pred: &dyn Fn(&str) -> bool| -> Vec<String> {
         let t = &q4.manifest.text.tensors;
         t.iter()
@@ -92,7 +99,7 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
 
     // candle reference.
     let candle = LoadedModel::load(model_dir.to_str().unwrap(), &Device::Cpu).unwrap();
-    let img = frame(candle.processor.tile_size() as u32);
+    let img = litevla::model::image::pattern_frame(candle.processor.tile_size() as u32);
     let instruction = "Drive to the red cube.";
     let enc = candle.processor.encode(&img, instruction).unwrap();
     let feats = candle
@@ -119,7 +126,7 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
     let mtmd_prompt = enc.prompt.replacen(&block, marker, 1);
     assert_ne!(mtmd_prompt, enc.prompt, "the image block is in the prompt");
 
-    for (files, check_logits) in [(&f32_files, true), (&q4, false)] {
+    for (files, check_logits) in [(&f32_files, true), (&q4, false), (&q4_mmproj, false)] {
         let model = LlamaModel::load_from_file(&backend, &files.text, &LlamaModelParams::default())
             .unwrap();
         let mut ctx = model

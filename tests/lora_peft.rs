@@ -3,59 +3,11 @@
 //! fixtures' square frame. The reverse direction (PEFT loads what litevla writes) needs torch
 //! and runs only with LITEVLA_PYTHON_TESTS=1.
 
-use candle_core::{DType, Device, Tensor};
+mod common;
+
+use common::model::{fixtures, load, max_diff, set_b_pattern, tail_logits, tiny};
 use litevla::model::lora::{LoraAdapter, LoraConfig, TargetModules};
-use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
-use litevla::model::{LoadedModel, Mode};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
-}
-
-fn load(path: &Path) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
-}
-
-fn tiny(tmp: &Path) -> (PathBuf, LoadedModel) {
-    let dir = tmp.join("tiny");
-    let bar = indicatif::ProgressBar::hidden();
-    write_scaffold(Preset::Tiny, &dir, 0, WeightDtype::F32, &bar, false).unwrap();
-    let lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
-    (dir, lm)
-}
-
-/// Logits of the last `n` positions of the square fixture frame.
-fn tail_logits(lm: &LoadedModel, n: usize) -> Tensor {
-    let r = load(&fixtures().join("model/square.safetensors"));
-    let ids = r["input_ids"]
-        .to_dtype(DType::U32)
-        .unwrap()
-        .unsqueeze(0)
-        .unwrap();
-    let feats = lm
-        .model
-        .image_features(&r["pixel_values"], Mode::Infer)
-        .unwrap();
-    let mut cache = lm.model.text.new_cache();
-    let h = lm
-        .model
-        .forward(&ids, Some(&feats), &mut cache, Mode::Infer)
-        .unwrap()
-        .squeeze(0)
-        .unwrap();
-    let t = h.dim(0).unwrap();
-    lm.model
-        .text
-        .logits(&h.narrow(0, t - n, n).unwrap())
-        .unwrap()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    litevla::model::vision::max_abs_diff(a, b).unwrap()
-}
 
 fn check_peft_adapter(name: &str, modules: usize) {
     let tmp = tempfile::tempdir().unwrap();
@@ -112,16 +64,7 @@ fn peft_loads_a_litevla_adapter() {
         use_rslora: false,
     };
     let adapter = LoraAdapter::init(&mut lm.model, config, 11).unwrap();
-    // Non-zero B from a fixed pattern, so the adapter changes the logits.
-    for (i, p) in adapter.params.iter().enumerate() {
-        let n = p.b.elem_count();
-        let v = (Tensor::arange(0f32, n as f32, &Device::Cpu).unwrap() * (0.7 + i as f64))
-            .unwrap()
-            .sin()
-            .unwrap()
-            * 0.1;
-        p.b.set(&v.unwrap().reshape(p.b.shape()).unwrap()).unwrap();
-    }
+    set_b_pattern(&adapter, 0.7, 0.1);
     let out = tmp.path().join("adapter");
     adapter.save(&out).unwrap();
     let logits = tail_logits(&lm, 16);

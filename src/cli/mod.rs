@@ -1,22 +1,18 @@
 //! Command-line interface: each subcommand is a thin call into a library stage.
 
+mod bench;
+mod bench_train;
 mod data;
-mod fine_tune;
-mod sim;
-
-use clap::{Parser, Subcommand};
-
-mod infer;
-
-use std::process::ExitCode;
-
-mod scaffold;
-
 mod export;
-
+mod fine_tune;
+mod infer;
+mod merge;
+mod scaffold;
+mod sim;
 mod validate;
 
-mod bench;
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -45,6 +41,8 @@ pub enum Command {
     Data(data::DataArgs),
     /// LoRA fine-tuning from a recipe (action-token NLL, frozen vision, resumable).
     FineTune(fine_tune::FineTuneArgs),
+    /// Fold a LoRA adapter into its base: an HF-layout checkpoint with merged FP32 weights.
+    Merge(merge::MergeArgs),
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
     /// End-to-end latency of a policy (GGUF pair or checkpoint), with peers; see docs/runtime.md.
@@ -52,6 +50,8 @@ pub enum Command {
     /// The action-drift gate: reference vs candidate on held-out frames (exit 0 pass, 1 fail,
     /// 2 could not run).
     Validate(validate::ValidateArgs),
+    /// Median fine-tune step time and peak RSS (one frame, paper's LoRA) vs PyTorch + PEFT.
+    BenchTrain(bench_train::BenchTrainArgs),
 }
 
 pub fn init_tracing(verbose: u8) {
@@ -75,8 +75,10 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Scaffold(args) => scaffold::run(args),
         Command::Data(a) => data::run(a),
         Command::FineTune(a) => fine_tune::run(a),
+        Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),
         Command::Validate(a) => validate::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::BenchTrain(a) => bench_train::run(a),
     }
 }
