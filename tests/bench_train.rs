@@ -28,19 +28,9 @@ fn bench_train_runs_and_engines_agree_on_the_first_loss() {
         env!("CARGO_MANIFEST_DIR"),
         "/scripts/bench_train_torch.py"
     ));
-    let python = std::env::var("LITEVLA_PYTHON_TESTS").as_deref() == Ok("1");
-    if python {
-        let py = std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
-            format!(
-                "{}/.cache/litevla-py/bin/python",
-                std::env::var("HOME").unwrap()
-            )
-        });
+    let python = common::model::python();
+    if let Some(py) = &python {
         cmd.arg("--python").arg(py);
-    } else {
-        eprintln!(
-            "PyTorch side skipped: set LITEVLA_PYTHON_TESTS=1 (needs torch, transformers, peft)"
-        );
     }
     let o = cmd.output().unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
@@ -59,7 +49,7 @@ fn bench_train_runs_and_engines_agree_on_the_first_loss() {
     assert_eq!(ours, first(&r["litevla_composed"]));
     assert_eq!(r["litevla"]["step_seconds"].as_array().unwrap().len(), 2);
     assert!(r["litevla"]["peak_rss_bytes"].as_u64().unwrap() > 0);
-    if python {
+    if python.is_some() {
         let theirs = first(&r["torch"]);
         assert!(
             (ours - theirs).abs() < 1e-4,

@@ -45,14 +45,9 @@ fn peft_list_targets_and_alpha_scaling_give_peft_logits() {
 
 #[test]
 fn peft_loads_a_litevla_adapter() {
-    if std::env::var("LITEVLA_PYTHON_TESTS").as_deref() != Ok("1") {
-        eprintln!("skipped: set LITEVLA_PYTHON_TESTS=1 (needs torch, transformers, peft)");
+    let Some(python) = common::model::python() else {
         return;
-    }
-    let python = std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
-        let home = std::env::var("HOME").unwrap();
-        format!("{home}/.cache/litevla-py/bin/python")
-    });
+    };
     let tmp = tempfile::tempdir().unwrap();
     let (ckpt, mut lm) = tiny(tmp.path());
     let config = LoraConfig {

@@ -229,16 +229,9 @@ fn peft_adapter_merges_to_peft_logits() {
     assert!(d_adapter < 1e-5, "{d_adapter}");
 
     // transformers itself loads the merged folder (opt-in: needs torch).
-    if std::env::var("LITEVLA_PYTHON_TESTS").as_deref() != Ok("1") {
-        eprintln!("transformers check skipped: set LITEVLA_PYTHON_TESTS=1");
+    let Some(python) = common::model::python() else {
         return;
-    }
-    let python = std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
-        format!(
-            "{}/.cache/litevla-py/bin/python",
-            std::env::var("HOME").unwrap()
-        )
-    });
+    };
     let status = std::process::Command::new(python)
         .arg(fixtures().join("check_merged_transformers.py"))
         .arg("--merged")

@@ -76,3 +76,20 @@ pub fn set_b_pattern(adapter: &LoraAdapter, freq: f64, amplitude: f64) {
         p.b.set(&v.unwrap().reshape(p.b.shape()).unwrap()).unwrap();
     }
 }
+
+/// The Python with torch, transformers and peft for the opt-in checks: `Some` only with
+/// `LITEVLA_PYTHON_TESTS=1` (`$LITEVLA_PYTHON`, else ~/.cache/litevla-py/bin/python).
+pub fn python() -> Option<String> {
+    if std::env::var("LITEVLA_PYTHON_TESTS").as_deref() != Ok("1") {
+        eprintln!(
+            "torch check skipped: set LITEVLA_PYTHON_TESTS=1 (needs torch, transformers, peft)"
+        );
+        return None;
+    }
+    Some(std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
+        format!(
+            "{}/.cache/litevla-py/bin/python",
+            std::env::var("HOME").unwrap()
+        )
+    }))
+}
