@@ -35,6 +35,9 @@ pub enum Error {
     /// A dataset problem; `location` is `file` or `file:line`.
     #[error("{location}: {msg}")]
     Dataset { location: String, msg: String },
+    /// The ROS 2 transport (DDS participant, topic, publisher).
+    #[error("ROS: {0}")]
+    Ros(String),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }

@@ -9,6 +9,7 @@ pub mod export;
 pub mod fsutil;
 pub mod model;
 pub mod policy;
+pub mod ros;
 pub mod sim;
 pub mod train;
 

@@ -14,6 +14,8 @@ mod scaffold;
 
 mod export;
 
+mod run;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "litevla",
@@ -43,6 +45,8 @@ pub enum Command {
     FineTune(fine_tune::FineTuneArgs),
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
+    /// The ROS 2 node: camera in, cmd_vel out at a steady heartbeat, zero on every fault.
+    Run(run::RunArgs),
 }
 
 pub fn init_tracing(verbose: u8) {
@@ -67,5 +71,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Data(a) => data::run(a),
         Command::FineTune(a) => fine_tune::run(a),
         Command::Export(a) => export::run(a),
+        Command::Run(a) => run::run(a),
     }
 }
