@@ -110,10 +110,42 @@ fn setup(dir: &Path) -> (PathBuf, [(RgbImage, Action); 2]) {
     (model, [a, b])
 }
 
+/// The node process; killed if the test fails before it stops it. Its stderr is drained on a
+/// thread: a full pipe would stall the node.
+struct NodeProc {
+    child: std::process::Child,
+    stderr: Option<std::thread::JoinHandle<String>>,
+}
+
+impl NodeProc {
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn sigterm(&self) {
+        let pid = self.pid().to_string();
+        let st = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+        assert!(st.success(), "kill -TERM {pid}");
+    }
+
+    /// Exit status and everything the node wrote to stderr.
+    fn wait(mut self) -> (std::process::ExitStatus, String) {
+        let status = self.child.wait().unwrap();
+        (status, self.stderr.take().unwrap().join().unwrap())
+    }
+}
+
+impl Drop for NodeProc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 /// `litevla run` on `domain`, loopback only, with the policy's values passed through
 /// untouched (limits are unit-tested), and a status line every second.
-fn node(model: &Path, domain: &str, stats: &Path, extra: &[&str]) -> std::process::Child {
-    Command::new(env!("CARGO_BIN_EXE_litevla"))
+fn node(model: &Path, domain: &str, stats: &Path, extra: &[&str]) -> NodeProc {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_litevla"))
         .args([
             "run",
             "--model",
@@ -130,7 +162,17 @@ fn node(model: &Path, domain: &str, stats: &Path, extra: &[&str]) -> std::proces
         .env("ROS_DOMAIN_ID", domain)
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap()
+        .unwrap();
+    let mut pipe = child.stderr.take().unwrap();
+    let stderr = std::thread::spawn(move || {
+        let mut s = String::new();
+        std::io::Read::read_to_string(&mut pipe, &mut s).unwrap();
+        s
+    });
+    NodeProc {
+        child,
+        stderr: Some(stderr),
+    }
 }
 
 fn peer(py: &Path, domain: &str, log: &Path) -> Command {
@@ -172,8 +214,8 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
     let log = tmp.path().join("peer.jsonl");
     let marker = tmp.path().join("kill");
 
-    let mut node = node(&model, &domain, &stats, &[]);
-    let peer = peer(&py, &domain, &log)
+    let node = node(&model, &domain, &stats, &[]);
+    let mut peer = peer(&py, &domain, &log)
         .arg(format!("--frame=a={}", tmp.path().join("a.rgb").display()))
         .arg(format!("--frame=b={}", tmp.path().join("b.rgb").display()))
         .args(["--width", &W.to_string(), "--height", &H.to_string()])
@@ -197,17 +239,15 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
             t0.elapsed() < Duration::from_secs(60),
             "peer never reached the last phase"
         );
+        if let Some(st) = peer.try_wait().unwrap() {
+            panic!("peer exited early: {st:?}");
+        }
         std::thread::sleep(Duration::from_millis(20));
     }
-    assert!(Command::new("kill")
-        .args(["-TERM", &node.id().to_string()])
-        .status()
-        .unwrap()
-        .success());
-    let out = node.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "node exit {:?}\n{stderr}", out.status);
-    let peer_status = peer.wait_with_output().unwrap().status;
+    node.sigterm();
+    let (status, stderr) = node.wait();
+    assert!(status.success(), "node exit {status:?}\n{stderr}");
+    let peer_status = peer.wait().unwrap();
     assert!(peer_status.success(), "peer: {peer_status:?}");
     assert!(
         stderr.contains("status: inference"),
@@ -324,7 +364,7 @@ fn flood() {
         tmp.path().join("stats.json"),
         tmp.path().join("peer.jsonl"),
     );
-    let mut node = node(&model, &domain, &stats, &[]);
+    let node = node(&model, &domain, &stats, &[]);
     let mut peer = peer(&py, &domain, &log)
         .args([
             "--frame=a=random",
@@ -338,7 +378,7 @@ fn flood() {
         .arg(format!("--phases=a:{secs}"))
         .spawn()
         .unwrap();
-    let status = format!("/proc/{}/status", node.id());
+    let status = format!("/proc/{}/status", node.pid());
     let mut rss = vec![];
     while peer.try_wait().unwrap().is_none() {
         let s = std::fs::read_to_string(&status).unwrap_or_default();
@@ -353,16 +393,11 @@ fn flood() {
         }
         std::thread::sleep(Duration::from_secs(1));
     }
-    Command::new("kill")
-        .args(["-TERM", &node.id().to_string()])
-        .status()
-        .unwrap();
-    let out = node.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    node.sigterm();
+    let (st, stderr) = node.wait();
+    assert!(st.success(), "{stderr}");
+    let status_lines = stderr.lines().filter(|l| l.starts_with("status:"));
+    println!("last status line: {}", status_lines.last().unwrap_or(""));
     let mut t = vec![];
     for line in std::fs::read_to_string(&log).unwrap().lines() {
         let j: serde_json::Value = serde_json::from_str(line).unwrap();

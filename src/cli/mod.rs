@@ -50,9 +50,11 @@ pub enum Command {
 }
 
 pub fn init_tracing(verbose: u8) {
+    // RustDDS (the ROS 2 node's DDS) warns on every send to a peer it reaches only over
+    // loopback; one level quieter than the rest keeps the node's log readable.
     let default = match verbose {
-        0 => "warn",
-        1 => "info",
+        0 => "warn,rustdds=error",
+        1 => "info,rustdds=warn",
         _ => "debug",
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
