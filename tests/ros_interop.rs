@@ -396,8 +396,11 @@ fn flood() {
     node.sigterm();
     let (st, stderr) = node.wait();
     assert!(st.success(), "{stderr}");
-    let status_lines = stderr.lines().filter(|l| l.starts_with("status:"));
-    println!("last status line: {}", status_lines.last().unwrap_or(""));
+    let mut status_lines = stderr.lines().filter(|l| l.starts_with("status:"));
+    println!(
+        "last status line: {}",
+        status_lines.next_back().unwrap_or("")
+    );
     let mut t = vec![];
     for line in std::fs::read_to_string(&log).unwrap().lines() {
         let j: serde_json::Value = serde_json::from_str(line).unwrap();

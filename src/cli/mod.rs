@@ -46,7 +46,7 @@ pub enum Command {
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
     /// The ROS 2 node: camera in, cmd_vel out at a steady heartbeat, zero on every fault.
-    Run(run::RunArgs),
+    Run(Box<run::RunArgs>),
 }
 
 pub fn init_tracing(verbose: u8) {
@@ -73,6 +73,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Data(a) => data::run(a),
         Command::FineTune(a) => fine_tune::run(a),
         Command::Export(a) => export::run(a),
-        Command::Run(a) => run::run(a),
+        Command::Run(a) => run::run(*a),
     }
 }
