@@ -11,6 +11,7 @@ pub mod model;
 pub mod plot;
 pub mod policy;
 pub mod runtime;
+pub mod ros;
 pub mod sim;
 pub mod train;
 pub mod validate;

@@ -7,6 +7,7 @@ mod export;
 mod fine_tune;
 mod infer;
 mod merge;
+mod run;
 mod scaffold;
 mod sim;
 mod validate;
@@ -52,12 +53,16 @@ pub enum Command {
     Validate(validate::ValidateArgs),
     /// Median fine-tune step time and peak RSS (one frame, paper's LoRA) vs PyTorch + PEFT.
     BenchTrain(bench_train::BenchTrainArgs),
+    /// The ROS 2 node: camera in, cmd_vel out at a steady heartbeat, zero on every fault.
+    Run(Box<run::RunArgs>),
 }
 
 pub fn init_tracing(verbose: u8) {
+    // RustDDS (the ROS 2 node's DDS) warns on every send to a peer it reaches only over
+    // loopback; one level quieter than the rest keeps the node's log readable.
     let default = match verbose {
-        0 => "warn",
-        1 => "info",
+        0 => "warn,rustdds=error",
+        1 => "info,rustdds=warn",
         _ => "debug",
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
@@ -80,5 +85,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Validate(a) => validate::run(a),
         Command::Bench(a) => bench::run(a),
         Command::BenchTrain(a) => bench_train::run(a),
+        Command::Run(a) => run::run(*a),
     }
 }
