@@ -186,6 +186,7 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
         warmup: a.warmup,
         instruction: a.instruction.clone(),
         frames: frames.iter().map(|p| p.display().to_string()).collect(),
+        omp_wait_policy: std::env::var("OMP_WAIT_POLICY").ok(),
     };
     let mut report = Report::new(info, &samples)?;
     if a.peers {
@@ -227,7 +228,7 @@ fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut
                 no_repack: spec.engine.no_repack(),
             };
             let note = format!(
-                "stock CLI, {tokens} tokens, its own encode + prompt eval + eval figures, load excluded"
+                "stock CLI, {tokens} tokens, its own prompt eval (incl. encodes) + eval figures, load excluded"
             );
             match peer.run(work) {
                 Ok(ms) => report.add_peer(cli, ms, note),

@@ -142,6 +142,9 @@ pub struct RunInfo {
     pub warmup: usize,
     pub instruction: String,
     pub frames: Vec<String>,
+    /// libgomp's wait policy (read at process start): spinning OpenMP threads collapse on an
+    /// oversubscribed CPU, so the figure depends on it (docs/runtime.md).
+    pub omp_wait_policy: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -231,8 +234,11 @@ impl Report {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "{} ({}, {} threads), end to end per frame incl. image decode:",
-            self.info.model, self.info.engine, self.info.threads
+            "{} ({}, {} threads, OMP_WAIT_POLICY {}), end to end per frame incl. image decode:",
+            self.info.model,
+            self.info.engine,
+            self.info.threads,
+            self.info.omp_wait_policy.as_deref().unwrap_or("unset")
         );
         let _ = writeln!(
             s,
@@ -336,7 +342,8 @@ fn run_logged(mut cmd: Command, what: &Path) -> Result<String> {
 }
 
 /// Stock `llama-mtmd-cli` on the same pair. Each run's figure is what the CLI itself reports
-/// for the work (image encode + prompt eval + token eval), i.e. without process start and load.
+/// for the work (prompt eval incl. image encodes + token eval), i.e. without process start and
+/// model load.
 pub struct MtmdCliPeer<'a> {
     pub binary: &'a Path,
     pub text: &'a Path,
@@ -374,7 +381,9 @@ impl MtmdCliPeer<'_> {
     }
 }
 
-/// Sum of "mtmd batch encoding done in N ms", "prompt eval time = N ms" and "eval time = N ms".
+/// `prompt eval time` + `eval time` from the CLI's `llama_perf_context_print`. Its prompt
+/// eval clock runs across the whole prompt, so it already holds the vision encodes that mtmd
+/// logs as "mtmd batch encoding done in N ms" (checked: their sum is within it).
 pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
     let num_after = |line: &str, key: &str| -> Option<f64> {
         let rest = &line[line.find(key)? + key.len()..];
@@ -384,8 +393,7 @@ pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
             .parse()
             .ok()
     };
-    let mut encode = 0.0;
-    let (mut prompt, mut eval) = (None, None);
+    let (mut encode, mut prompt, mut eval) = (0.0, None, None);
     for line in log.lines() {
         if let Some(v) = num_after(line, "mtmd batch encoding done in") {
             encode += v;
@@ -395,7 +403,9 @@ pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
             eval = Some(v);
         }
     }
-    Some(encode + prompt? + eval?)
+    let prompt: f64 = prompt?;
+    // Guards the claim above against a llama.cpp that times the prompt differently.
+    (encode <= prompt).then(|| prompt + eval.unwrap_or(0.0))
 }
 
 /// HF transformers FP32 on a candle checkpoint via scripts/bench_transformers.py.
@@ -446,7 +456,13 @@ mod tests {
         let log = "mtmd batch encoding done in 1733 ms\nmtmd batch encoding done in 1572 ms\n\
             llama_perf_context_print: prompt eval time =     312.50 ms /   150 tokens\n\
             llama_perf_context_print:        eval time =      26.00 ms /     2 runs\n";
-        assert_eq!(parse_mtmd_cli_ms(log), Some(1733.0 + 1572.0 + 312.5 + 26.0));
+        assert_eq!(
+            parse_mtmd_cli_ms(log),
+            None,
+            "encodes must lie within prompt eval"
+        );
+        let log = log.replace("312.50", "3651.00");
+        assert_eq!(parse_mtmd_cli_ms(&log), Some(3651.0 + 26.0));
         assert_eq!(parse_mtmd_cli_ms("nothing"), None);
     }
 }
