@@ -254,7 +254,7 @@ impl LlamaPolicy {
                 mmproj.display()
             )));
         }
-        // SAFETY: as above; the marker pointer is only read during init (mtmd copies it).
+        // SAFETY: plain-data params (mtmd's default marker); the model outlives mtmd (drop order).
         let mtmd = unsafe {
             let mut p = sys::mtmd_context_params_default();
             p.use_gpu = opts.mmproj_gpu;
