@@ -278,38 +278,17 @@ impl Report {
     }
 }
 
-/// A latency histogram in the style of the training loss plot.
+/// A histogram of the end-to-end latencies, 30 equal bins from the fastest to the slowest run.
 pub fn histogram_svg(runs_ms: &[f64], title: &str) -> String {
-    let (w, h, m) = (640.0, 320.0, 40.0);
+    const BINS: usize = 30;
     let lo = runs_ms.iter().copied().fold(f64::MAX, f64::min);
     let hi = runs_ms.iter().copied().fold(f64::MIN, f64::max);
-    let bins = 30usize;
-    let width = ((hi - lo) / bins as f64).max(1e-6);
-    let mut counts = vec![0usize; bins];
+    let width = ((hi - lo) / BINS as f64).max(1e-3);
+    let mut counts = vec![0u64; BINS];
     for &x in runs_ms {
-        counts[(((x - lo) / width) as usize).min(bins - 1)] += 1;
+        counts[(((x - lo) / width) as usize).min(BINS - 1)] += 1;
     }
-    let top = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
-    let bw = (w - 2.0 * m) / bins as f64;
-    let mut bars = String::new();
-    for (i, &c) in counts.iter().enumerate() {
-        let bh = (h - 2.0 * m) * c as f64 / top;
-        let _ = write!(
-            bars,
-            r##"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{bh:.1}" fill="#1f77b4"/>"##,
-            m + i as f64 * bw,
-            h - m - bh,
-            (bw - 1.0).max(0.5)
-        );
-    }
-    format!(
-        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}"><rect width="100%" height="100%" fill="white"/><text x="{m}" y="20" font-size="14">{} ({} runs, max count {top})</text>{bars}<line x1="{m}" y1="{b}" x2="{r}" y2="{b}" stroke="black"/><text x="{m}" y="{t}" font-size="12">{lo:.1} ms</text><text x="{r}" y="{t}" font-size="12" text-anchor="end">{hi:.1} ms</text></svg>"##,
-        title.replace('&', "&amp;").replace('<', "&lt;"),
-        runs_ms.len(),
-        b = h - m,
-        r = w - m,
-        t = h - m + 16.0,
-    )
+    crate::plot::histogram(title, "ms per frame", lo, width, &[("runs", counts)])
 }
 
 /// The work every peer repeats: the same frame file, instruction, answer length and threads.
