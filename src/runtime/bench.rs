@@ -142,6 +142,9 @@ pub struct RunInfo {
     pub warmup: usize,
     pub instruction: String,
     pub frames: Vec<String>,
+    /// libgomp's wait policy (read at process start): spinning OpenMP threads collapse on an
+    /// oversubscribed CPU, so the figure depends on it (docs/runtime.md).
+    pub omp_wait_policy: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -231,8 +234,11 @@ impl Report {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "{} ({}, {} threads), end to end per frame incl. image decode:",
-            self.info.model, self.info.engine, self.info.threads
+            "{} ({}, {} threads, OMP_WAIT_POLICY {}), end to end per frame incl. image decode:",
+            self.info.model,
+            self.info.engine,
+            self.info.threads,
+            self.info.omp_wait_policy.as_deref().unwrap_or("unset")
         );
         let _ = writeln!(
             s,
@@ -272,38 +278,17 @@ impl Report {
     }
 }
 
-/// A latency histogram in the style of the training loss plot.
+/// A histogram of the end-to-end latencies, 30 equal bins from the fastest to the slowest run.
 pub fn histogram_svg(runs_ms: &[f64], title: &str) -> String {
-    let (w, h, m) = (640.0, 320.0, 40.0);
+    const BINS: usize = 30;
     let lo = runs_ms.iter().copied().fold(f64::MAX, f64::min);
     let hi = runs_ms.iter().copied().fold(f64::MIN, f64::max);
-    let bins = 30usize;
-    let width = ((hi - lo) / bins as f64).max(1e-6);
-    let mut counts = vec![0usize; bins];
+    let width = ((hi - lo) / BINS as f64).max(1e-3);
+    let mut counts = vec![0u64; BINS];
     for &x in runs_ms {
-        counts[(((x - lo) / width) as usize).min(bins - 1)] += 1;
+        counts[(((x - lo) / width) as usize).min(BINS - 1)] += 1;
     }
-    let top = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
-    let bw = (w - 2.0 * m) / bins as f64;
-    let mut bars = String::new();
-    for (i, &c) in counts.iter().enumerate() {
-        let bh = (h - 2.0 * m) * c as f64 / top;
-        let _ = write!(
-            bars,
-            r##"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{bh:.1}" fill="#1f77b4"/>"##,
-            m + i as f64 * bw,
-            h - m - bh,
-            (bw - 1.0).max(0.5)
-        );
-    }
-    format!(
-        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}"><rect width="100%" height="100%" fill="white"/><text x="{m}" y="20" font-size="14">{} ({} runs, max count {top})</text>{bars}<line x1="{m}" y1="{b}" x2="{r}" y2="{b}" stroke="black"/><text x="{m}" y="{t}" font-size="12">{lo:.1} ms</text><text x="{r}" y="{t}" font-size="12" text-anchor="end">{hi:.1} ms</text></svg>"##,
-        title.replace('&', "&amp;").replace('<', "&lt;"),
-        runs_ms.len(),
-        b = h - m,
-        r = w - m,
-        t = h - m + 16.0,
-    )
+    crate::plot::histogram(title, "ms per frame", lo, width, &[("runs", counts)])
 }
 
 /// The work every peer repeats: the same frame file, instruction, answer length and threads.
@@ -336,7 +321,8 @@ fn run_logged(mut cmd: Command, what: &Path) -> Result<String> {
 }
 
 /// Stock `llama-mtmd-cli` on the same pair. Each run's figure is what the CLI itself reports
-/// for the work (image encode + prompt eval + token eval), i.e. without process start and load.
+/// for the work (prompt eval incl. image encodes + token eval), i.e. without process start and
+/// model load.
 pub struct MtmdCliPeer<'a> {
     pub binary: &'a Path,
     pub text: &'a Path,
@@ -374,7 +360,9 @@ impl MtmdCliPeer<'_> {
     }
 }
 
-/// Sum of "mtmd batch encoding done in N ms", "prompt eval time = N ms" and "eval time = N ms".
+/// `prompt eval time` + `eval time` from the CLI's `llama_perf_context_print`. Its prompt
+/// eval clock runs across the whole prompt, so it already holds the vision encodes that mtmd
+/// logs as "mtmd batch encoding done in N ms" (checked: their sum is within it).
 pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
     let num_after = |line: &str, key: &str| -> Option<f64> {
         let rest = &line[line.find(key)? + key.len()..];
@@ -384,8 +372,7 @@ pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
             .parse()
             .ok()
     };
-    let mut encode = 0.0;
-    let (mut prompt, mut eval) = (None, None);
+    let (mut encode, mut prompt, mut eval) = (0.0, None, None);
     for line in log.lines() {
         if let Some(v) = num_after(line, "mtmd batch encoding done in") {
             encode += v;
@@ -395,7 +382,9 @@ pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
             eval = Some(v);
         }
     }
-    Some(encode + prompt? + eval?)
+    let prompt: f64 = prompt?;
+    // Guards the claim above against a llama.cpp that times the prompt differently.
+    (encode <= prompt).then(|| prompt + eval.unwrap_or(0.0))
 }
 
 /// HF transformers FP32 on a candle checkpoint via scripts/bench_transformers.py.
@@ -446,7 +435,13 @@ mod tests {
         let log = "mtmd batch encoding done in 1733 ms\nmtmd batch encoding done in 1572 ms\n\
             llama_perf_context_print: prompt eval time =     312.50 ms /   150 tokens\n\
             llama_perf_context_print:        eval time =      26.00 ms /     2 runs\n";
-        assert_eq!(parse_mtmd_cli_ms(log), Some(1733.0 + 1572.0 + 312.5 + 26.0));
+        assert_eq!(
+            parse_mtmd_cli_ms(log),
+            None,
+            "encodes must lie within prompt eval"
+        );
+        let log = log.replace("312.50", "3651.00");
+        assert_eq!(parse_mtmd_cli_ms(&log), Some(3651.0 + 26.0));
         assert_eq!(parse_mtmd_cli_ms("nothing"), None);
     }
 }
