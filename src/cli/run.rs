@@ -1,23 +1,33 @@
 //! `litevla run`: the ROS 2 node. Camera frames in, `cmd_vel` out at a steady heartbeat.
 
-use crate::action::contract::CONTRACT_FILE;
-use crate::action::ActionContract;
-use crate::model::policy::CandlePolicy;
-use crate::policy::Policy;
 use crate::ros::dds::DdsTransport;
 use crate::ros::{Node, NodeConfig, SystemClock};
+use crate::runtime::{open_policy, EngineOptions, PolicySpec};
 use anyhow::{Context, Result};
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// Checkpoint folder (HF layout with action_contract.json) driving the node.
+    /// The policy: an exported text `.gguf` (llama.cpp; mmproj beside it), or a checkpoint
+    /// folder / hub id (candle, with its action_contract.json).
     #[arg(long)]
-    pub model: PathBuf,
+    pub model: String,
+    /// The mmproj of a GGUF model (default: the one export wrote beside it).
+    #[arg(long)]
+    pub mmproj: Option<PathBuf>,
+    /// A PEFT adapter applied to a candle checkpoint.
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
+    /// Inference threads (llama.cpp; default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Text layers on the GPU for CUDA builds (-1: all).
+    #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
+    pub n_gpu_layers: i32,
     /// Parameters file: TOML, or YAML (flat, or a ROS 2 `ros__parameters` file). Flags win.
     #[arg(long)]
     pub params: Option<PathBuf>,
@@ -80,20 +90,21 @@ pub struct ParamArgs {
     pub localhost_only: bool,
 }
 
-/// The policy the node drives: the candle reference loaded from a checkpoint folder.
-fn load_policy(model: &Path) -> Result<Box<dyn Policy + Send>> {
-    let dev = candle_core::Device::Cpu;
-    let source = model.to_string_lossy();
-    let lm = crate::model::LoadedModel::load(&source, &dev)
-        .with_context(|| format!("loading model {}", model.display()))?;
-    let contract = ActionContract::load(&model.join(CONTRACT_FILE))?;
-    Ok(Box::new(CandlePolicy::new(lm, &contract)?))
-}
-
 pub fn run(args: RunArgs) -> Result<ExitCode> {
     let overrides = serde_json::to_value(&args.params_given)?;
     let cfg = NodeConfig::resolve(args.params.as_deref(), overrides)?;
-    let policy = load_policy(&args.model)?;
+    let spec = PolicySpec {
+        model: args.model.clone(),
+        mmproj: args.mmproj.clone(),
+        adapter: args.adapter.clone(),
+        engine: EngineOptions {
+            threads: args.threads,
+            n_gpu_layers: args.n_gpu_layers,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let policy = open_policy(&spec).with_context(|| format!("loading policy {}", args.model))?;
     let stop = Arc::new(AtomicBool::new(false));
     let s = Arc::clone(&stop);
     // SIGINT and SIGTERM ("termination" feature): the heartbeat loop sees the flag and sends

@@ -137,9 +137,11 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
-type Decisions = (Vec<crate::policy::Decision>, Vec<crate::policy::Decision>);
-
-fn gate(a: &ValidateArgs, t: &Thresholds, split: Split) -> anyhow::Result<(Report, Decisions)> {
+fn gate(
+    a: &ValidateArgs,
+    t: &Thresholds,
+    split: Split,
+) -> anyhow::Result<(Report, crate::validate::Pair)> {
     let engine = EngineOptions {
         threads: a.threads,
         ..Default::default()

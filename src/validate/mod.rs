@@ -464,7 +464,10 @@ pub struct Subjects<'a> {
     pub f32_gguf: Option<(&'a str, &'a mut dyn Policy)>,
 }
 
-/// Runs every subject on `frames` and judges the candidate.
+/// The reference's and the candidate's decisions, frame by frame.
+pub type Pair = (Vec<Decision>, Vec<Decision>);
+
+/// Runs every subject on `frames` and judges the candidate; also returns the decisions.
 pub fn validate(
     subjects: Subjects<'_>,
     frames: &[ValFrame],
@@ -472,7 +475,7 @@ pub fn validate(
     thresholds: &Thresholds,
     data: (&str, Split),
     bar: &ProgressBar,
-) -> Result<(Report, (Vec<Decision>, Vec<Decision>))> {
+) -> Result<(Report, Pair)> {
     let (rn, cn) = (
         subjects.reference.0.to_string(),
         subjects.candidate.0.to_string(),

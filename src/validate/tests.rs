@@ -79,15 +79,15 @@ fn one_bin_shift_is_measured_in_units_and_bins() {
     let crate::action::CodecSpec::Bins(spec) = &c.contract().codec else {
         panic!("bins")
     };
-    for d in 0..DIMS {
-        assert!((res[d] - spec.ranges[d].span() / 32.0).abs() < 1e-6);
+    for (r, range) in res.iter().zip(&spec.ranges) {
+        assert!((r - range.span() / 32.0).abs() < 1e-6);
     }
     let base = act(0.1, 0.3);
     let a: Vec<Decision> = (0..100).map(|_| decision(c.as_ref(), base)).collect();
     let mut b = a.clone();
     // Three frames move one bin in linear_x, one frame moves five bins in angular_z.
-    for i in 0..3 {
-        b[i] = decision(c.as_ref(), act(base.linear_x + res[0], base.angular_z));
+    for d in b.iter_mut().take(3) {
+        *d = decision(c.as_ref(), act(base.linear_x + res[0], base.angular_z));
     }
     b[3] = decision(
         c.as_ref(),
