@@ -4,6 +4,7 @@
 pub mod action;
 pub mod cli;
 pub mod data;
+pub mod demo;
 pub mod error;
 pub mod export;
 pub mod fsutil;

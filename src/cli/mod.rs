@@ -3,6 +3,7 @@
 mod bench;
 mod bench_train;
 mod data;
+mod demo;
 mod export;
 mod fine_tune;
 mod infer;
@@ -36,6 +37,9 @@ pub enum Command {
     /// Closed-loop evaluation of policies in the synthetic world (success against latency);
     /// `render` and `expert` look at the world itself.
     Sim(sim::SimArgs),
+    /// The whole path on the embedded default: scaffold, synthesize, fine-tune, merge,
+    /// export, validate, simulate, bench; one table at the end.
+    Demo(demo::DemoArgs),
     /// Write a random-init SmolVLM checkpoint in HF layout (weights, tokenizer, configs).
     Scaffold(scaffold::ScaffoldArgs),
     /// Datasets: check, stats, import.
@@ -78,6 +82,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Infer(a) => infer::run(a).map(|()| ExitCode::SUCCESS),
         Command::Sim(cmd) => sim::run(cmd),
         Command::Scaffold(args) => scaffold::run(args),
+        Command::Demo(a) => demo::run(a),
         Command::Data(a) => data::run(a),
         Command::FineTune(a) => fine_tune::run(a),
         Command::Merge(a) => merge::run(a),

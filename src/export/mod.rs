@@ -24,7 +24,7 @@ use std::time::Instant;
 pub use quantize::TensorOverride;
 
 /// Output type of a file (`--quant`, `--mmproj-quant`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Quant {
     F32,

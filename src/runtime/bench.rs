@@ -23,7 +23,7 @@ pub struct Sample {
 }
 
 /// The paper's Table II columns plus percentiles, in milliseconds.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
 pub struct Summary {
     pub runs: usize,
     pub mean_ms: f64,

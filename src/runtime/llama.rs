@@ -23,7 +23,7 @@ const CHAT_TEMPLATE_KEY: &str = "tokenizer.chat_template";
 
 /// `llama_backend_init` once per process (it only sets up ggml's tables; never freed), with
 /// llama/ggml/mtmd logs routed to `tracing` (visible with `-v`).
-fn init_backend() {
+pub(crate) fn init_backend() {
     static INIT: Once = Once::new();
     INIT.call_once(|| {
         llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());

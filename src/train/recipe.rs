@@ -25,6 +25,10 @@ pub struct Recipe {
     pub optimizer: AdamWRecipe,
     pub schedule: ScheduleRecipe,
     pub train: TrainRecipe,
+    /// Drift-gate thresholds for exports of this model (`litevla validate --thresholds`
+    /// reads them from the recipe); default: the gate's defaults.
+    #[serde(default)]
+    pub validate: Option<crate::validate::Thresholds>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,0 +1,700 @@
+//! `litevla demo`: the whole path on the embedded default, stage by stage, each stage
+//! recorded with the hashes of what it consumed and produced, and skipped on a re-run when
+//! its inputs did not change.
+
+use crate::export::{export, ExportOptions, Quant};
+use crate::model::merge::{merge, MergeOptions};
+use crate::model::scaffold::{write_scaffold, Preset, WeightDtype};
+use crate::runtime::{open_policy, PolicySpec};
+use crate::sim::eval::{evaluate, latency_of, SweepRow};
+use crate::sim::synth::{synthesize, SynthOptions};
+use crate::sim::{ExpertPolicy, SimConfig};
+use crate::train::{fine_tune, Recipe};
+use crate::validate::{self, Report};
+use crate::{Error, Result};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The world the demo's demonstrations come from: one object per room, a neutral look, a
+/// third of the tasks "stop" (see docs/demo.md for why).
+pub const DEMO_WORLD: &str = include_str!("../recipes/demo-world.toml");
+
+/// Sizes of one demo run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DemoOptions {
+    pub out: PathBuf,
+    pub quick: bool,
+    pub force: bool,
+    pub episodes: u64,
+    pub train_steps: u64,
+    pub validate_max_frames: usize,
+    pub sim_episodes: u64,
+    pub sim_latencies_ms: Vec<u64>,
+    pub bench_runs: usize,
+}
+
+impl DemoOptions {
+    pub fn new(out: PathBuf, quick: bool, force: bool) -> Self {
+        if quick {
+            DemoOptions {
+                out,
+                quick,
+                force,
+                episodes: 16,
+                train_steps: 60,
+                validate_max_frames: 60,
+                sim_episodes: 2,
+                sim_latencies_ms: vec![0, 500],
+                bench_runs: 5,
+            }
+        } else {
+            DemoOptions {
+                out,
+                quick,
+                force,
+                episodes: 40,
+                train_steps: 200,
+                validate_max_frames: 0,
+                sim_episodes: 10,
+                sim_latencies_ms: vec![0, 150, 500, 1000],
+                bench_runs: 30,
+            }
+        }
+    }
+}
+
+/// One stage as the run manifest records it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageRecord {
+    pub name: String,
+    /// sha256 over the stage's parameters and its inputs' hashes: equal means "same work".
+    pub key: String,
+    pub inputs: BTreeMap<String, String>,
+    pub outputs: BTreeMap<String, String>,
+    pub seconds: f64,
+    pub skipped: bool,
+}
+
+/// `demo.json`: every stage, with hashes, so a shipped GGUF traces back to data and recipe.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct RunManifest {
+    pub tool_version: String,
+    pub machine: String,
+    pub recipe: String,
+    pub world: String,
+    pub options: Option<DemoOptions>,
+    pub stages: Vec<StageRecord>,
+    pub table: Vec<TableRow>,
+    pub verdict: Option<bool>,
+}
+
+/// One row of the final table: a policy, how good, how far from FP32, how it drives, how fast.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TableRow {
+    pub policy: String,
+    pub token_accuracy: Option<f64>,
+    pub mae: Option<[f64; 2]>,
+    pub baseline_token_accuracy: Option<f64>,
+    pub baseline_mae: Option<[f64; 2]>,
+    pub agreement_with_fp32: Option<f64>,
+    pub gate: Option<bool>,
+    /// Success at 0 ms injected latency in closed loop.
+    pub sim_success: Option<f64>,
+    pub latency_ms: Option<f64>,
+    pub bytes: Option<u64>,
+}
+
+/// sha256 of a file, or of a folder's files (relative path + content, in name order).
+pub fn hash_path(path: &Path) -> Result<String> {
+    let mut h = Sha256::new();
+    let mut files = Vec::new();
+    collect(path, path, &mut files)?;
+    for (rel, p) in files {
+        h.update(rel.as_bytes());
+        let mut f = std::fs::File::open(&p).map_err(|e| Error::io(&p, e))?;
+        std::io::copy(&mut f, &mut h).map_err(|e| Error::io(&p, e))?;
+    }
+    Ok(format!("{:x}", h.finalize()))
+}
+
+fn collect(root: &Path, p: &Path, out: &mut Vec<(String, PathBuf)>) -> Result<()> {
+    let meta = std::fs::metadata(p).map_err(|e| Error::io(p, e))?;
+    if meta.is_file() {
+        let rel = p
+            .strip_prefix(root)
+            .unwrap_or(p)
+            .to_string_lossy()
+            .into_owned();
+        out.push((rel, p.to_path_buf()));
+        return Ok(());
+    }
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
+        .map_err(|e| Error::io(p, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    for e in entries {
+        collect(root, &e, out)?;
+    }
+    Ok(())
+}
+
+struct Runner<'a> {
+    opts: &'a DemoOptions,
+    previous: Vec<StageRecord>,
+    manifest: RunManifest,
+    bar: &'a ProgressBar,
+}
+
+impl Runner<'_> {
+    /// Runs `work` unless the last run recorded the same key and its outputs are unchanged.
+    fn stage(
+        &mut self,
+        name: &str,
+        params: &str,
+        inputs: &[&Path],
+        outputs: &[PathBuf],
+        work: impl FnOnce() -> Result<()>,
+    ) -> Result<bool> {
+        self.bar.set_message(name.to_string());
+        let mut h = Sha256::new();
+        h.update(name.as_bytes());
+        h.update(params.as_bytes());
+        let mut ins = BTreeMap::new();
+        for i in inputs {
+            let d = hash_path(i)?;
+            h.update(d.as_bytes());
+            ins.insert(self.rel(i), d);
+        }
+        let key = format!("{:x}", h.finalize());
+        let t0 = Instant::now();
+        let prev = self
+            .previous
+            .iter()
+            .find(|s| s.name == name && s.key == key);
+        let unchanged = !self.opts.force
+            && prev.is_some_and(|p| {
+                outputs.iter().all(|o| {
+                    p.outputs
+                        .get(&self.rel(o))
+                        .is_some_and(|want| hash_path(o).is_ok_and(|got| &got == want))
+                })
+            });
+        if !unchanged {
+            work()?;
+        }
+        let mut outs = BTreeMap::new();
+        for o in outputs {
+            outs.insert(self.rel(o), hash_path(o)?);
+        }
+        self.manifest.stages.push(StageRecord {
+            name: name.into(),
+            key,
+            inputs: ins,
+            outputs: outs,
+            seconds: t0.elapsed().as_secs_f64(),
+            skipped: unchanged,
+        });
+        self.save()?;
+        self.bar.inc(1);
+        Ok(!unchanged)
+    }
+
+    fn rel(&self, p: &Path) -> String {
+        p.strip_prefix(&self.opts.out)
+            .unwrap_or(p)
+            .to_string_lossy()
+            .into_owned()
+    }
+
+    fn save(&self) -> Result<()> {
+        let json = serde_json::to_string_pretty(&self.manifest).expect("manifest serializes");
+        crate::fsutil::write_atomic(&self.opts.out.join("demo.json"), json.as_bytes())
+    }
+}
+
+fn machine() -> String {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!(
+        "{} {} ({cores} cores)",
+        std::env::consts::OS,
+        std::env::consts::ARCH
+    )
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))
+}
+
+const QUANTS: [Quant; 3] = [Quant::F32, Quant::Q8_0, Quant::Q4KM];
+
+/// Runs the demo into `opts.out`; returns the manifest with the final table.
+pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest> {
+    let out = &opts.out;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let previous = read_json::<RunManifest>(&out.join("demo.json"))
+        .map(|m| m.stages)
+        .unwrap_or_default();
+    let (base, data, run, merged, exports, reports) = (
+        out.join("checkpoints/tiny-base"),
+        out.join("data/demo"),
+        out.join("checkpoints/demo"),
+        out.join("checkpoints/demo-merged"),
+        out.join("export"),
+        out.join("reports"),
+    );
+    let sets = vec![
+        format!("base_model={:?}", base.display().to_string()),
+        format!("dataset={:?}", data.display().to_string()),
+        format!("output={:?}", run.display().to_string()),
+        format!("train.max_steps={}", opts.train_steps),
+        format!("train.eval_every={}", opts.train_steps),
+        format!("train.checkpoint_every={}", opts.train_steps),
+    ];
+    let recipe = Recipe::parse(crate::train::recipe::DEMO, "embedded demo recipe", &sets)?;
+    let world: SimConfig = toml::from_str(DEMO_WORLD)
+        .map_err(|e| Error::Invalid(format!("embedded demo world: {e}")))?;
+    let thresholds = recipe.validate.clone().unwrap_or_default();
+    let stages = 8 + 2 * QUANTS.len() as u64;
+    let bar = multi.add(ProgressBar::new(stages));
+    bar.set_style(
+        ProgressStyle::with_template("demo [{elapsed_precise}] {bar:30} {pos}/{len} stages: {msg}")
+            .expect("static template"),
+    );
+    let mut r = Runner {
+        opts,
+        previous,
+        manifest: RunManifest {
+            tool_version: env!("CARGO_PKG_VERSION").into(),
+            machine: machine(),
+            recipe: toml::to_string(&recipe).expect("recipe serializes"),
+            world: world.to_toml(),
+            options: Some(opts.clone()),
+            ..Default::default()
+        },
+        bar: &bar,
+    };
+    let hidden = ProgressBar::hidden;
+
+    r.stage(
+        "scaffold",
+        "tiny seed 0 f32",
+        &[],
+        std::slice::from_ref(&base),
+        || write_scaffold(Preset::Tiny, &base, 0, WeightDtype::F32, &hidden(), true),
+    )?;
+    let synth_params = format!(
+        "{} episodes seed 0 val 0.2\n{}",
+        opts.episodes,
+        world.to_toml()
+    );
+    r.stage(
+        "synthesize",
+        &synth_params,
+        &[],
+        std::slice::from_ref(&data),
+        || {
+            let o = SynthOptions {
+                episodes: opts.episodes,
+                seed: 0,
+                sim: world.clone(),
+                writer: crate::data::WriterOptions {
+                    split_seed: 0,
+                    val_fraction: 0.2,
+                    overwrite: true,
+                    ..Default::default()
+                },
+            };
+            synthesize(&data, &o, &multi.add(ProgressBar::new(opts.episodes))).map(|_| ())
+        },
+    )?;
+    let adapter = run.join("adapter");
+    let eval_file = run.join("eval.json");
+    r.stage(
+        "fine-tune",
+        &r.manifest.recipe.clone(),
+        &[&base, &data],
+        &[
+            adapter.clone(),
+            run.join("contract.json"),
+            eval_file.clone(),
+        ],
+        || {
+            if run.exists() {
+                std::fs::remove_dir_all(&run).map_err(|e| Error::io(&run, e))?;
+            }
+            let s = fine_tune(&recipe, false, true)?;
+            let json = serde_json::to_string_pretty(&s.eval).expect("eval serializes");
+            crate::fsutil::write_atomic(&eval_file, json.as_bytes())
+        },
+    )?;
+    r.stage(
+        "merge",
+        "",
+        &[&base, &run.join("adapter"), &run.join("contract.json")],
+        std::slice::from_ref(&merged),
+        || {
+            merge(
+                &MergeOptions {
+                    base: base.display().to_string(),
+                    adapter: adapter.clone(),
+                    out: merged.clone(),
+                    contract: Some(run.join("contract.json")),
+                    no_contract: false,
+                    force: true,
+                },
+                &hidden(),
+            )
+            .map(|_| ())
+        },
+    )?;
+    let mut files = BTreeMap::new();
+    for q in QUANTS {
+        let text = exports.join(format!("demo-{}.gguf", q.suffix()));
+        let mmproj_q = if q == Quant::F32 {
+            Quant::F32
+        } else {
+            Quant::F16
+        };
+        let mmproj = exports.join(format!("mmproj-demo-{}.gguf", mmproj_q.suffix()));
+        r.stage(
+            &format!("export {}", q.suffix()),
+            q.suffix(),
+            &[&merged],
+            &[text.clone(), mmproj.clone()],
+            || {
+                export(
+                    &ExportOptions {
+                        model: merged.clone(),
+                        out_dir: exports.clone(),
+                        name: Some("demo".into()),
+                        quant: q,
+                        mmproj_quant: Some(mmproj_q),
+                        overrides: Vec::new(),
+                        contract: None,
+                        threads: 0,
+                    },
+                    &hidden(),
+                )
+                .map(|_| ())
+            },
+        )?;
+        files.insert(q, (text, mmproj));
+    }
+    // The F32 reference is the merged checkpoint in candle.
+    let reference_spec = PolicySpec {
+        model: merged.display().to_string(),
+        ..Default::default()
+    };
+    let ds = crate::data::Dataset::open(&data)?;
+    let frames = validate::frames(&ds, crate::data::Split::Val, 1, opts.validate_max_frames)?;
+    let mut reports_by_quant = BTreeMap::new();
+    for q in QUANTS {
+        let (text, mmproj) = files[&q].clone();
+        let dir = reports.join(format!("validate-{}", q.suffix()));
+        let params = format!("{:?} {}", thresholds, opts.validate_max_frames);
+        let f32_text = files[&Quant::F32].0.clone();
+        let inputs: Vec<&Path> = vec![&merged, &text, &mmproj, &data];
+        r.stage(
+            &format!("validate {}", q.suffix()),
+            &params,
+            &inputs,
+            &[dir.join("report.json")],
+            || {
+                let mut reference = open_policy(&reference_spec)?;
+                let mut candidate = open_policy(&PolicySpec {
+                    model: text.display().to_string(),
+                    mmproj: Some(mmproj.clone()),
+                    ..Default::default()
+                })?;
+                let contract = reference
+                    .contract()
+                    .cloned()
+                    .ok_or_else(|| Error::Invalid("reference has no contract".into()))?;
+                let mut f32_policy = if q == Quant::F32 {
+                    None
+                } else {
+                    Some(open_policy(&PolicySpec {
+                        model: f32_text.display().to_string(),
+                        ..Default::default()
+                    })?)
+                };
+                let codec = contract.codec()?;
+                let f32_name = f32_text.display().to_string();
+                let (rn, cn) = (merged.display().to_string(), text.display().to_string());
+                let subjects = validate::Subjects {
+                    reference: (&rn, reference.as_mut()),
+                    candidate: (&cn, candidate.as_mut()),
+                    f32_gguf: f32_policy.as_mut().map(|p| {
+                        (
+                            f32_name.as_str(),
+                            p.as_mut() as &mut dyn crate::policy::Policy,
+                        )
+                    }),
+                };
+                let vbar = multi.add(ProgressBar::new(frames.len() as u64));
+                let (report, (rd, cd)) = validate::validate(
+                    subjects,
+                    &frames,
+                    codec.as_ref(),
+                    &thresholds,
+                    (&data.display().to_string(), crate::data::Split::Val),
+                    &vbar,
+                )?;
+                vbar.finish_and_clear();
+                validate::write_report(&dir, &report, Some((&rd, &cd)))
+            },
+        )?;
+        reports_by_quant.insert(q, read_json::<Report>(&dir.join("report.json"))?);
+    }
+    // Closed loop: expert, FP32 and Q4_K_M, on the demo world, held-out seeds.
+    let sim_dir = reports.join("sim");
+    let (q4_text, q4_mmproj) = files[&Quant::Q4KM].clone();
+    let sim_params = format!(
+        "{} episodes {:?} seed 1000",
+        opts.sim_episodes, opts.sim_latencies_ms
+    );
+    r.stage(
+        "sim",
+        &sim_params,
+        &[&merged, &q4_text, &q4_mmproj],
+        &[sim_dir.join("sim.json")],
+        || {
+            let mut rows = Vec::new();
+            let sbar = multi.add(ProgressBar::new(
+                3 * opts.sim_episodes * opts.sim_latencies_ms.len() as u64,
+            ));
+            let ctx = (&world, opts, &sbar);
+            sweep("expert", &mut ExpertPolicy::new(&world), ctx, &mut rows)?;
+            sweep(
+                "fp32 (candle)",
+                open_policy(&reference_spec)?.as_mut(),
+                ctx,
+                &mut rows,
+            )?;
+            let q4 = PolicySpec {
+                model: q4_text.display().to_string(),
+                mmproj: Some(q4_mmproj.clone()),
+                ..Default::default()
+            };
+            sweep(
+                "q4_k_m (llama.cpp)",
+                open_policy(&q4)?.as_mut(),
+                ctx,
+                &mut rows,
+            )?;
+            sbar.finish_and_clear();
+            std::fs::create_dir_all(&sim_dir).map_err(|e| Error::io(&sim_dir, e))?;
+            crate::fsutil::write_atomic(
+                &sim_dir.join("sim.md"),
+                crate::sim::eval::markdown(&rows, opts.sim_episodes, 1000).as_bytes(),
+            )?;
+            crate::fsutil::write_atomic(
+                &sim_dir.join("success_vs_latency.svg"),
+                crate::sim::eval::sweep_svg(&rows).as_bytes(),
+            )?;
+            crate::fsutil::write_atomic(
+                &sim_dir.join("sim.json"),
+                serde_json::to_string_pretty(&rows)
+                    .expect("rows serialize")
+                    .as_bytes(),
+            )
+        },
+    )?;
+    let bench_file = reports.join("bench.json");
+    r.stage(
+        "bench",
+        &format!("{} runs", opts.bench_runs),
+        &[&q4_text, &q4_mmproj, &data],
+        std::slice::from_ref(&bench_file),
+        || {
+            let mut p = open_policy(&PolicySpec {
+                model: q4_text.display().to_string(),
+                mmproj: Some(q4_mmproj.clone()),
+                ..Default::default()
+            })?;
+            let imgs: Vec<PathBuf> = frames.iter().take(8).map(|f| f.image.clone()).collect();
+            let bbar = multi.add(ProgressBar::new(opts.bench_runs as u64));
+            let samples = crate::runtime::bench::measure(
+                p.as_mut(),
+                &imgs,
+                &frames[0].instruction,
+                2,
+                opts.bench_runs,
+                &bbar,
+            )?;
+            bbar.finish_and_clear();
+            let ms: Vec<f64> = samples
+                .iter()
+                .map(|s| s.total.as_secs_f64() * 1e3)
+                .collect();
+            let summary = crate::runtime::bench::Summary::of(&ms)?;
+            crate::fsutil::write_atomic(
+                &bench_file,
+                serde_json::to_string_pretty(&summary)
+                    .expect("summary serializes")
+                    .as_bytes(),
+            )
+        },
+    )?;
+    bar.finish_and_clear();
+    r.manifest.table = table(
+        &run.join("eval.json"),
+        &reports_by_quant,
+        &sim_dir.join("sim.json"),
+        &bench_file,
+        &files,
+    )?;
+    // The gate's verdict is on F32 and Q8_0; Q4_K_M is reported, not gated.
+    r.manifest.verdict = Some(
+        [Quant::F32, Quant::Q8_0]
+            .iter()
+            .all(|q| reports_by_quant[q].verdict.pass),
+    );
+    r.save()?;
+    crate::fsutil::write_atomic(&out.join("demo.md"), markdown(&r.manifest).as_bytes())?;
+    Ok(r.manifest)
+}
+
+/// One policy over the demo's latencies.
+fn sweep<P: crate::sim::SimPolicy + ?Sized>(
+    name: &str,
+    policy: &mut P,
+    (world, opts, bar): (&SimConfig, &DemoOptions, &ProgressBar),
+    rows: &mut Vec<SweepRow>,
+) -> Result<()> {
+    for &ms in &opts.sim_latencies_ms {
+        let summary = evaluate(
+            policy,
+            world,
+            1000,
+            opts.sim_episodes,
+            latency_of(Some(ms)),
+            bar,
+        )?;
+        rows.push(SweepRow {
+            policy: name.into(),
+            latency_ms: Some(ms),
+            summary,
+        });
+    }
+    Ok(())
+}
+
+fn table(
+    eval: &Path,
+    reports: &BTreeMap<Quant, Report>,
+    sim: &Path,
+    bench: &Path,
+    files: &BTreeMap<Quant, (PathBuf, PathBuf)>,
+) -> Result<Vec<TableRow>> {
+    let e: crate::train::Evaluation = read_json(eval)?;
+    let reference = reports.get(&Quant::F32).and_then(|r| r.quality.first());
+    let rows: Vec<SweepRow> = read_json(sim)?;
+    let b: crate::runtime::bench::Summary = read_json(bench)?;
+    let success = |name: &str| {
+        rows.iter()
+            .find(|r| r.policy.starts_with(name) && r.latency_ms == Some(0))
+            .map(|r| r.summary.success_rate as f64)
+    };
+    let mut out = vec![
+        TableRow {
+            policy: "expert".into(),
+            token_accuracy: None,
+            mae: None,
+            baseline_token_accuracy: None,
+            baseline_mae: None,
+            agreement_with_fp32: None,
+            gate: None,
+            sim_success: success("expert"),
+            latency_ms: None,
+            bytes: None,
+        },
+        TableRow {
+            policy: "fp32 (candle, merged)".into(),
+            // Free-running decisions, as every row: the validation reference's.
+            token_accuracy: reference.map(|x| x.token_accuracy),
+            mae: reference.map(|x| x.mae),
+            baseline_token_accuracy: Some(e.baseline_token_accuracy),
+            baseline_mae: Some(e.baseline_mae),
+            agreement_with_fp32: Some(1.0),
+            gate: None,
+            sim_success: success("fp32"),
+            latency_ms: None,
+            bytes: None,
+        },
+    ];
+    for (q, rep) in reports {
+        let quality = rep.quality.get(1);
+        let (t, m) = &files[q];
+        let bytes = std::fs::metadata(t).map_or(0, |x| x.len())
+            + std::fs::metadata(m).map_or(0, |x| x.len());
+        out.push(TableRow {
+            policy: format!("{} (llama.cpp)", q.suffix()),
+            token_accuracy: quality.map(|x| x.token_accuracy),
+            mae: quality.map(|x| x.mae),
+            baseline_token_accuracy: None,
+            baseline_mae: None,
+            agreement_with_fp32: Some(rep.drift.token_agreement),
+            gate: Some(rep.verdict.pass),
+            sim_success: if *q == Quant::Q4KM {
+                success("q4_k_m")
+            } else {
+                None
+            },
+            latency_ms: (*q == Quant::Q4KM).then_some(b.mean_ms),
+            bytes: Some(bytes),
+        });
+    }
+    Ok(out)
+}
+
+fn opt<T>(v: Option<T>, f: impl Fn(T) -> String) -> String {
+    v.map_or("-".into(), f)
+}
+
+pub fn markdown(m: &RunManifest) -> String {
+    let mut s = String::from("# litevla demo\n\n| policy | token acc (baseline) | MAE linear_x / angular_z (baseline) | agreement with FP32 | drift gate | sim success @ 0 ms | latency (mean) | size |\n|---|---|---|---|---|---|---|---|\n");
+    for r in &m.table {
+        let acc = match (r.token_accuracy, r.baseline_token_accuracy) {
+            (Some(a), Some(b)) => format!("{a:.3} ({b:.3})"),
+            (Some(a), None) => format!("{a:.3}"),
+            _ => "-".into(),
+        };
+        let mae = match (r.mae, r.baseline_mae) {
+            (Some(a), Some(b)) => format!("{:.4} / {:.4} ({:.4} / {:.4})", a[0], a[1], b[0], b[1]),
+            (Some(a), None) => format!("{:.4} / {:.4}", a[0], a[1]),
+            _ => "-".into(),
+        };
+        s.push_str(&format!(
+            "| {} | {acc} | {mae} | {} | {} | {} | {} | {} |\n",
+            r.policy,
+            opt(r.agreement_with_fp32, |a| format!("{:.1} %", 100.0 * a)),
+            opt(r.gate, |g| if g { "pass".into() } else { "fail".into() }),
+            opt(r.sim_success, |x| format!("{:.0} %", 100.0 * x)),
+            opt(r.latency_ms, |x| format!("{x:.1} ms")),
+            opt(r.bytes, |b| format!("{:.1} MB", b as f64 / 1e6)),
+        ));
+    }
+    s.push_str("\n| stage | seconds | skipped |\n|---|---|---|\n");
+    for st in &m.stages {
+        s.push_str(&format!(
+            "| {} | {:.1} | {} |\n",
+            st.name, st.seconds, st.skipped
+        ));
+    }
+    s.push_str(&format!(
+        "\nDrift gate (F32 and Q8_0 must pass; Q4_K_M is reported): **{}**\n",
+        match m.verdict {
+            Some(true) => "PASS",
+            Some(false) => "FAIL",
+            None => "not run",
+        }
+    ));
+    s
+}
