@@ -158,3 +158,44 @@ fn resume_after_kill_reaches_the_uninterrupted_final_loss() {
         "uninterrupted {a} vs resumed {b}"
     );
 }
+
+#[test]
+fn vision_tower_lora_trains_through_the_tower_every_step() {
+    let s = setup(2);
+    let r = &s.root;
+    let recipe = demo(
+        r,
+        "v",
+        &[
+            r#"lora.targets=["vision","connector","text","lm_head"]"#,
+            "train.max_steps=3",
+            "train.batch_size=2",
+            "train.eval_every=0",
+            "train.checkpoint_every=0",
+            "train.max_eval_frames=4",
+        ],
+    );
+    let summary = fine_tune(&recipe, false, false).unwrap();
+    assert_eq!(summary.steps, 3);
+    // Every LoRA B (zeros at init) moved, the tower's included: gradients flow through the
+    // tower, which runs on the cached pixels every step.
+    let bytes = std::fs::read(r.join("v/adapter/adapter_model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut kinds = std::collections::BTreeSet::new();
+    for (name, view) in st.tensors() {
+        if !name.ends_with("lora_B.weight") {
+            continue;
+        }
+        let moved = view
+            .data()
+            .chunks_exact(4)
+            .any(|c| f32::from_le_bytes(c.try_into().unwrap()) != 0.0);
+        assert!(moved, "{name} did not move");
+        for k in ["vision_model", "connector", "text_model", "lm_head"] {
+            if name.contains(k) {
+                kinds.insert(k);
+            }
+        }
+    }
+    assert_eq!(kinds.len(), 4, "{kinds:?}");
+}

@@ -6,7 +6,7 @@
 
 use super::optim::AdamW;
 use super::recipe::Recipe;
-use super::trainer::{batch_loss, clip, Example};
+use super::trainer::{batch_loss, clip, Cached, Example};
 use crate::action::{Action, ActionContract, Interval};
 use crate::model::lora::{LoraAdapter, LoraConfig, TargetModules};
 use crate::model::{ops, LoadedModel, Mode};
@@ -113,6 +113,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
         n_prompt,
         n_target: target.len(),
         features,
+        slots: enc.pixels.tensor.dim(0)?,
         action: Action::from_array([0.2, -0.3]),
     };
     let targets: TargetModules = recipe.lora.target_modules()?;
@@ -137,7 +138,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
         for i in 0..opts.warmup + opts.steps {
             adapter.train(i as u64);
             let t0 = Instant::now();
-            let loss = batch_loss(lm, &[&ex], false)?;
+            let loss = batch_loss(lm, &[&ex], Cached::Connector)?;
             let grads = loss.backward()?;
             let mut g: Vec<Tensor> = vars
                 .iter()

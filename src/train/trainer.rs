@@ -25,8 +25,22 @@ pub(crate) struct Example {
     pub(crate) ids: Vec<u32>,
     pub(crate) n_prompt: usize,
     pub(crate) n_target: usize,
+    /// What [`Cached`] says: connector output, tower output, or the unique pixel tiles.
     pub(crate) features: Tensor,
+    /// Image slots in the prompt (tiles + overview).
+    pub(crate) slots: usize,
     pub(crate) action: Action,
+}
+
+/// How far the frozen part of the vision path reaches, i.e. what an example caches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Cached {
+    /// Tower and connector frozen: the connector's output.
+    Connector,
+    /// Connector adapted: the tower's output (the connector runs every step).
+    Tower,
+    /// Tower adapted: the pixels, one tile for a 1x1 grid (the overview is the same pixels).
+    Pixels,
 }
 
 /// Validation metrics, with the best constant-action baseline beside them.
@@ -114,21 +128,21 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
     };
     let adapter = LoraAdapter::init(&mut lm.model, lcfg, recipe.seed)?;
     let vars = adapter.vars();
-    let cache_features = !recipe.lora.adapts_vision();
-    if !cache_features {
-        return Err(Error::Invalid(
-            "LoRA on the vision tower is not supported by fine-tune yet (features are cached)"
-                .into(),
-        ));
-    }
+    let level = if recipe.lora.adapts_vision() {
+        Cached::Pixels
+    } else if recipe.lora.adapts_connector() {
+        Cached::Tower
+    } else {
+        Cached::Connector
+    };
 
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let t_feat = Instant::now();
     let mut cache = FeatureCache {
-        tower_only: recipe.lora.adapts_connector(),
-        ..Default::default()
+        level,
+        map: HashMap::new(),
+        computed: 0,
     };
-    let run_connector = cache.tower_only;
     let train = prepare(&lm, &ds, Split::Train, codec.as_ref(), &mut cache, progress)?;
     let val = prepare(&lm, &ds, Split::Val, codec.as_ref(), &mut cache, progress)?;
     let feature_seconds = t_feat.elapsed().as_secs_f64();
@@ -184,7 +198,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
             codec.as_ref(),
             &baseline,
             recipe.train.max_eval_frames,
-            run_connector,
+            level,
         )
     };
     let mut last_eval = None;
@@ -202,7 +216,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
                     &train[sample_index(recipe.seed, k, train.len())]
                 })
                 .collect();
-            let loss = batch_loss(&lm, &batch, run_connector)?;
+            let loss = batch_loss(&lm, &batch, level)?;
             let scaled = (&loss / recipe.train.grad_accum as f64)?;
             loss_sum += loss.to_scalar::<f32>()? as f64;
             let grads = scaled.backward()?;
@@ -269,24 +283,30 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
     })
 }
 
-/// Frozen outputs keyed by image content and processor settings: the connector's when it is
-/// frozen too, else the tower's (the connector then runs, with its adapter, every step).
-#[derive(Default)]
+/// Frozen outputs keyed by image content and processor settings, at the [`Cached`] level.
 struct FeatureCache {
     map: HashMap<[u8; 32], Tensor>,
     computed: usize,
-    tower_only: bool,
+    level: Cached,
 }
 
-/// Tower output for a frame; a 1x1 grid's overview equals its tile, so the tower runs once
-/// (as `SmolVlm::frame_features` does).
-fn tower_features(lm: &LoadedModel, pixels: &crate::model::image::PixelValues) -> Result<Tensor> {
+/// The unique tiles of a frame: a 1x1 grid's overview equals its tile, so the tower runs once
+/// on it (as `SmolVlm::frame_features` does) and its output serves both image slots.
+fn unique_tiles(pixels: &crate::model::image::PixelValues) -> Result<Tensor> {
     let t = &pixels.tensor;
     if pixels.grid.rows * pixels.grid.cols == 1 && t.dim(0)? == 2 {
-        let one = lm.model.vision.forward(&t.narrow(0, 0, 1)?, Mode::Infer)?;
-        return Ok(Tensor::cat(&[&one, &one], 0)?);
+        return Ok(t.narrow(0, 0, 1)?);
     }
-    Ok(lm.model.vision.forward(t, Mode::Infer)?)
+    Ok(t.clone())
+}
+
+/// Per-slot tower output for `tiles` from [`unique_tiles`] (`slots` image slots).
+fn tower_slots(lm: &LoadedModel, tiles: &Tensor, slots: usize, mode: Mode) -> Result<Tensor> {
+    let f = lm.model.vision.forward(tiles, mode)?;
+    if f.dim(0)? == slots {
+        return Ok(f);
+    }
+    Ok(Tensor::cat(&vec![&f; slots], 0)?)
 }
 
 fn prepare(
@@ -297,7 +317,7 @@ fn prepare(
     cache: &mut FeatureCache,
     progress: bool,
 ) -> Result<Vec<Example>> {
-    let tower_only = cache.tower_only;
+    let level = cache.level;
     let settings = match &lm.files.preprocessor {
         Some(p) => std::fs::read(p).map_err(|e| Error::io(p, e))?,
         None => Vec::new(),
@@ -322,10 +342,13 @@ fn prepare(
         let features = match cache.map.get(&key) {
             Some(f) => f.clone(),
             None => {
-                let f = if tower_only {
-                    tower_features(lm, &enc.pixels)?
-                } else {
-                    lm.model.frame_features(&enc.pixels, Mode::Infer)?
+                let f = match level {
+                    Cached::Connector => lm.model.frame_features(&enc.pixels, Mode::Infer)?,
+                    Cached::Tower => {
+                        let slots = enc.pixels.tensor.dim(0)?;
+                        tower_slots(lm, &unique_tiles(&enc.pixels)?, slots, Mode::Infer)?
+                    }
+                    Cached::Pixels => unique_tiles(&enc.pixels)?,
                 }
                 .detach();
                 cache.computed += 1;
@@ -335,6 +358,7 @@ fn prepare(
         };
         let target = codec.encode(row.record.action);
         let n_prompt = enc.input_ids.len();
+        let slots = enc.pixels.tensor.dim(0)?;
         let mut ids = enc.input_ids;
         ids.extend(&target);
         out.push(Example {
@@ -342,6 +366,7 @@ fn prepare(
             n_prompt,
             n_target: target.len(),
             features,
+            slots,
             action: row.record.action,
         });
         bar.inc(1);
@@ -351,18 +376,17 @@ fn prepare(
 }
 
 /// Logits (n_target, vocab) at the positions that predict the target tokens.
-fn target_logits(
-    lm: &LoadedModel,
-    ex: &Example,
-    mode: Mode,
-    run_connector: bool,
-) -> Result<Tensor> {
+fn target_logits(lm: &LoadedModel, ex: &Example, mode: Mode, level: Cached) -> Result<Tensor> {
     let ids = Tensor::new(ex.ids.as_slice(), lm.model.text.device())?.unsqueeze(0)?;
     let mut kv = lm.model.text.new_cache();
-    let features = if run_connector {
-        lm.model.connector.forward(&ex.features)?
-    } else {
-        ex.features.clone()
+    let features = match level {
+        Cached::Connector => ex.features.clone(),
+        Cached::Tower => lm.model.connector.forward(&ex.features)?,
+        Cached::Pixels => {
+            lm.model
+                .connector
+                .forward(&tower_slots(lm, &ex.features, ex.slots, mode)?)?
+        }
     };
     let h = lm.model.forward(&ids, Some(&features), &mut kv, mode)?;
     // Only the supervised rows reach lm_head (position p predicts token p + 1).
@@ -371,14 +395,10 @@ fn target_logits(
 }
 
 /// Mean NLL over the batch's target tokens.
-pub(crate) fn batch_loss(
-    lm: &LoadedModel,
-    batch: &[&Example],
-    run_connector: bool,
-) -> Result<Tensor> {
+pub(crate) fn batch_loss(lm: &LoadedModel, batch: &[&Example], level: Cached) -> Result<Tensor> {
     let mut total: Option<Tensor> = None;
     for ex in batch {
-        let logits = target_logits(lm, ex, Mode::Train, run_connector)?;
+        let logits = target_logits(lm, ex, Mode::Train, level)?;
         let target = Tensor::new(&ex.ids[ex.n_prompt..], logits.device())?;
         let nll = candle_nn::loss::cross_entropy(&logits, &target)?;
         total = Some(match total {
@@ -444,7 +464,7 @@ fn evaluate(
     codec: &dyn ActionCodec,
     base: &Baseline,
     max_frames: usize,
-    run_connector: bool,
+    level: Cached,
 ) -> Result<Evaluation> {
     let n = if max_frames == 0 {
         val.len()
@@ -455,7 +475,7 @@ fn evaluate(
     let (mut mae, mut base_mae) = ([0.0f64; DIMS], [0.0f64; DIMS]);
     let mut refusals = 0;
     for ex in &val[..n] {
-        let logits = target_logits(lm, ex, Mode::Infer, run_connector)?;
+        let logits = target_logits(lm, ex, Mode::Infer, level)?;
         let want = &ex.ids[ex.n_prompt..];
         // Teacher-forced, constrained as deployed decoding is: at each position the argmax
         // among the tokens the codec allows after the true prefix.
