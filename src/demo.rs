@@ -6,7 +6,7 @@ use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
 use crate::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use crate::runtime::{open_policy, PolicySpec};
-use crate::sim::eval::{evaluate, latency_of, SweepRow};
+use crate::sim::eval::{Sweep, SweepRow};
 use crate::sim::synth::{synthesize, SynthOptions};
 use crate::sim::{ExpertPolicy, SimConfig};
 use crate::train::{fine_tune, Recipe};
@@ -231,6 +231,9 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     serde_json::from_str(&text).map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))
 }
 
+/// Closed-loop worlds: not the demonstrations' (synthesized with seed 0).
+const SIM_SEED: u64 = 1000;
+
 const QUANTS: [Quant; 3] = [Quant::F32, Quant::Q8_0, Quant::Q4KM];
 
 /// Runs the demo into `opts.out`; returns the manifest with the final table.
@@ -406,42 +409,22 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
             &inputs,
             &[dir.join("report.json")],
             || {
-                let mut reference = open_policy(&reference_spec)?;
-                let mut candidate = open_policy(&PolicySpec {
-                    model: text.display().to_string(),
-                    mmproj: Some(mmproj.clone()),
-                    ..Default::default()
-                })?;
-                let contract = reference
-                    .contract()
-                    .cloned()
-                    .ok_or_else(|| Error::Invalid("reference has no contract".into()))?;
-                let mut f32_policy = if q == Quant::F32 {
-                    None
-                } else {
-                    Some(open_policy(&PolicySpec {
+                let specs = validate::Specs {
+                    reference: reference_spec.clone(),
+                    candidate: PolicySpec {
+                        model: text.display().to_string(),
+                        mmproj: Some(mmproj.clone()),
+                        ..Default::default()
+                    },
+                    f32_gguf: (q != Quant::F32).then(|| PolicySpec {
                         model: f32_text.display().to_string(),
                         ..Default::default()
-                    })?)
-                };
-                let codec = contract.codec()?;
-                let f32_name = f32_text.display().to_string();
-                let (rn, cn) = (merged.display().to_string(), text.display().to_string());
-                let subjects = validate::Subjects {
-                    reference: (&rn, reference.as_mut()),
-                    candidate: (&cn, candidate.as_mut()),
-                    f32_gguf: f32_policy.as_mut().map(|p| {
-                        (
-                            f32_name.as_str(),
-                            p.as_mut() as &mut dyn crate::policy::Policy,
-                        )
                     }),
                 };
                 let vbar = multi.add(ProgressBar::new(frames.len() as u64));
                 let (report, (rd, cd)) = validate::validate(
-                    subjects,
+                    &specs,
                     &frames,
-                    codec.as_ref(),
                     &thresholds,
                     (&data.display().to_string(), crate::data::Split::Val),
                     &vbar,
@@ -456,7 +439,7 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     let sim_dir = reports.join("sim");
     let (q4_text, q4_mmproj) = files[&Quant::Q4KM].clone();
     let sim_params = format!(
-        "{} episodes {:?} seed 1000",
+        "{} episodes {:?} seed {SIM_SEED}",
         opts.sim_episodes, opts.sim_latencies_ms
     );
     r.stage(
@@ -465,16 +448,21 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         &[&merged, &q4_text, &q4_mmproj],
         &[sim_dir.join("sim.json")],
         || {
-            let mut rows = Vec::new();
+            let sweep = Sweep {
+                cfg: &world,
+                seed: SIM_SEED,
+                episodes: opts.sim_episodes,
+                latencies: opts.sim_latencies_ms.iter().map(|&ms| Some(ms)).collect(),
+            };
             let sbar = multi.add(ProgressBar::new(
                 3 * opts.sim_episodes * opts.sim_latencies_ms.len() as u64,
             ));
-            let ctx = (&world, opts, &sbar);
-            sweep("expert", &mut ExpertPolicy::new(&world), ctx, &mut rows)?;
-            sweep(
+            let mut rows = Vec::new();
+            sweep.run("expert", &mut ExpertPolicy::new(&world), &sbar, &mut rows)?;
+            sweep.run(
                 "fp32 (candle)",
                 open_policy(&reference_spec)?.as_mut(),
-                ctx,
+                &sbar,
                 &mut rows,
             )?;
             let q4 = PolicySpec {
@@ -482,28 +470,14 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                 mmproj: Some(q4_mmproj.clone()),
                 ..Default::default()
             };
-            sweep(
+            sweep.run(
                 "q4_k_m (llama.cpp)",
                 open_policy(&q4)?.as_mut(),
-                ctx,
+                &sbar,
                 &mut rows,
             )?;
             sbar.finish_and_clear();
-            std::fs::create_dir_all(&sim_dir).map_err(|e| Error::io(&sim_dir, e))?;
-            crate::fsutil::write_atomic(
-                &sim_dir.join("sim.md"),
-                crate::sim::eval::markdown(&rows, opts.sim_episodes, 1000).as_bytes(),
-            )?;
-            crate::fsutil::write_atomic(
-                &sim_dir.join("success_vs_latency.svg"),
-                crate::sim::eval::sweep_svg(&rows).as_bytes(),
-            )?;
-            crate::fsutil::write_atomic(
-                &sim_dir.join("sim.json"),
-                serde_json::to_string_pretty(&rows)
-                    .expect("rows serialize")
-                    .as_bytes(),
-            )
+            sweep.write(&sim_dir, &rows).map(|_| ())
         },
     )?;
     let bench_file = reports.join("bench.json");
@@ -559,31 +533,6 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     r.save()?;
     crate::fsutil::write_atomic(&out.join("demo.md"), markdown(&r.manifest).as_bytes())?;
     Ok(r.manifest)
-}
-
-/// One policy over the demo's latencies.
-fn sweep<P: crate::sim::SimPolicy + ?Sized>(
-    name: &str,
-    policy: &mut P,
-    (world, opts, bar): (&SimConfig, &DemoOptions, &ProgressBar),
-    rows: &mut Vec<SweepRow>,
-) -> Result<()> {
-    for &ms in &opts.sim_latencies_ms {
-        let summary = evaluate(
-            policy,
-            world,
-            1000,
-            opts.sim_episodes,
-            latency_of(Some(ms)),
-            bar,
-        )?;
-        rows.push(SweepRow {
-            policy: name.into(),
-            latency_ms: Some(ms),
-            summary,
-        });
-    }
-    Ok(())
 }
 
 fn table(

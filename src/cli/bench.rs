@@ -1,10 +1,11 @@
 //! `litevla bench`: end-to-end latency of any policy (GGUF pair or candle checkpoint), with
 //! peers measured in the same run.
 
+use super::policy_args::PolicyArgs;
 use crate::runtime::bench::{
     histogram_svg, measure, transformers_peer, MtmdCliPeer, PeerWork, Report, RunInfo,
 };
-use crate::runtime::{open_policy, EngineOptions, PolicySpec};
+use crate::runtime::{open_policy, PolicySpec};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -12,18 +13,8 @@ use std::process::ExitCode;
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    /// Text `.gguf` (llama.cpp engine) or a checkpoint folder / Hub id (candle reference).
-    #[arg(long)]
-    pub model: String,
-    /// mmproj GGUF (default: the sibling mmproj-<model file name>).
-    #[arg(long)]
-    pub mmproj: Option<PathBuf>,
-    /// PEFT adapter folder on a candle base checkpoint.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
-    /// Action contract the policy must use (default: the model's own).
-    #[arg(long)]
-    pub contract: Option<PathBuf>,
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     /// Folder of PNG/JPEG frames, used in name order, cycled (default: one rendered frame of
     /// the synthetic world, written to a temp file so decoding it is measured too).
     #[arg(long)]
@@ -32,26 +23,6 @@ pub struct BenchArgs {
     pub runs: usize,
     #[arg(long, default_value_t = 10)]
     pub warmup: usize,
-    /// CPU threads (llama.cpp, mtmd, candle and the peers); default: all cores.
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// Text layers on the GPU (-1: all).
-    #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
-    pub n_gpu_layers: i32,
-    /// Keep the mmproj on the CPU.
-    #[arg(long)]
-    pub mmproj_cpu: bool,
-    #[arg(long, default_value_t = 512)]
-    pub n_ctx: u32,
-    /// Default: the codec's answer length (at most 12).
-    #[arg(long)]
-    pub max_new_tokens: Option<usize>,
-    /// Disable llama.cpp weight repacking (default: only when ggml was built with AMX).
-    #[arg(long)]
-    pub no_repack: bool,
-    /// Encode both image chunks even when they are the same pixels (stock llama.cpp's work).
-    #[arg(long)]
-    pub no_tile_reuse: bool,
     #[arg(long, default_value = "drive to the red cube")]
     pub instruction: String,
     /// Write the report as JSON here.
@@ -126,29 +97,6 @@ fn manifest_source(text: &Path) -> Option<String> {
     m["source"].as_str().map(String::from)
 }
 
-fn spec(a: &BenchArgs) -> PolicySpec {
-    if let Some(t) = a.threads {
-        // candle's kernels size their rayon pool from this; set before any pool exists.
-        std::env::set_var("RAYON_NUM_THREADS", t.to_string());
-    }
-    PolicySpec {
-        model: a.model.clone(),
-        mmproj: a.mmproj.clone(),
-        adapter: a.adapter.clone(),
-        contract: a.contract.clone(),
-        engine: EngineOptions {
-            n_ctx: a.n_ctx,
-            max_new_tokens: a.max_new_tokens,
-            threads: a.threads,
-            n_gpu_layers: a.n_gpu_layers,
-            mmproj_gpu: !a.mmproj_cpu,
-            no_repack: a.no_repack.then_some(true),
-            reuse_tile_embedding: !a.no_tile_reuse,
-            ..EngineOptions::default()
-        },
-    }
-}
-
 pub fn run(a: BenchArgs) -> Result<ExitCode> {
     let tmp = std::env::temp_dir().join(format!("litevla-bench-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
@@ -159,8 +107,8 @@ pub fn run(a: BenchArgs) -> Result<ExitCode> {
 }
 
 fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
-    let spec = spec(a);
-    let mut policy = open_policy(&spec).with_context(|| format!("opening {}", a.model))?;
+    let spec = a.policy.spec();
+    let mut policy = open_policy(&spec).with_context(|| format!("opening {}", a.policy.model))?;
     let pb = progress_bar("bench");
     let samples = measure(
         policy.as_mut(),
@@ -175,7 +123,7 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
     let gguf = spec.is_gguf();
     let threads = spec.engine.threads();
     let info = RunInfo {
-        model: a.model.clone(),
+        model: a.policy.model.clone(),
         mmproj: if gguf {
             Some(spec.mmproj_path()?.display().to_string())
         } else {
@@ -205,7 +153,7 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
         crate::fsutil::write_atomic(p, json.as_bytes())?;
     }
     if let Some(p) = &a.plot {
-        let title = format!("{} end-to-end latency", a.model);
+        let title = format!("{} end-to-end latency", a.policy.model);
         crate::fsutil::write_atomic(p, histogram_svg(&report.runs_ms, &title).as_bytes())?;
     }
     Ok(ExitCode::SUCCESS)
@@ -222,9 +170,9 @@ fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut
             let mmproj = spec.mmproj_path().unwrap_or_default();
             let peer = MtmdCliPeer {
                 binary: bin,
-                text: Path::new(&a.model),
+                text: Path::new(&a.policy.model),
                 mmproj: &mmproj,
-                n_ctx: a.n_ctx,
+                n_ctx: a.policy.engine.n_ctx,
                 no_repack: spec.engine.no_repack(),
             };
             let note = format!(
@@ -241,9 +189,9 @@ fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut
     pb.inc(1);
     let checkpoint = a.peer_checkpoint.clone().or_else(|| {
         if spec.is_gguf() {
-            manifest_source(Path::new(&a.model))
+            manifest_source(Path::new(&a.policy.model))
         } else {
-            Some(a.model.clone())
+            Some(a.policy.model.clone())
         }
     });
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/bench_transformers.py");

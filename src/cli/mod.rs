@@ -8,6 +8,7 @@ mod export;
 mod fine_tune;
 mod infer;
 mod merge;
+mod policy_args;
 mod run;
 mod scaffold;
 mod sim;

@@ -1,8 +1,9 @@
 //! `litevla run`: the ROS 2 node. Camera frames in, `cmd_vel` out at a steady heartbeat.
 
+use super::policy_args::PolicyArgs;
 use crate::ros::dds::DdsTransport;
 use crate::ros::{Node, NodeConfig, SystemClock};
-use crate::runtime::{open_policy, EngineOptions, PolicySpec};
+use crate::runtime::open_policy;
 use anyhow::{Context, Result};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -12,22 +13,8 @@ use std::sync::Arc;
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// The policy: an exported text `.gguf` (llama.cpp; mmproj beside it), or a checkpoint
-    /// folder / hub id (candle, with its action_contract.json).
-    #[arg(long)]
-    pub model: String,
-    /// The mmproj of a GGUF model (default: the one export wrote beside it).
-    #[arg(long)]
-    pub mmproj: Option<PathBuf>,
-    /// A PEFT adapter applied to a candle checkpoint.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
-    /// Inference threads (llama.cpp; default: all cores).
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// Text layers on the GPU for CUDA builds (-1: all).
-    #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
-    pub n_gpu_layers: i32,
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     /// Parameters file: TOML, or YAML (flat, or a ROS 2 `ros__parameters` file). Flags win.
     #[arg(long)]
     pub params: Option<PathBuf>,
@@ -93,18 +80,9 @@ pub struct ParamArgs {
 pub fn run(args: RunArgs) -> Result<ExitCode> {
     let overrides = serde_json::to_value(&args.params_given)?;
     let cfg = NodeConfig::resolve(args.params.as_deref(), overrides)?;
-    let spec = PolicySpec {
-        model: args.model.clone(),
-        mmproj: args.mmproj.clone(),
-        adapter: args.adapter.clone(),
-        engine: EngineOptions {
-            threads: args.threads,
-            n_gpu_layers: args.n_gpu_layers,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
-    let policy = open_policy(&spec).with_context(|| format!("loading policy {}", args.model))?;
+    let spec = args.policy.spec();
+    let policy =
+        open_policy(&spec).with_context(|| format!("loading policy {}", args.policy.model))?;
     let stop = Arc::new(AtomicBool::new(false));
     let s = Arc::clone(&stop);
     // SIGINT and SIGTERM ("termination" feature): the heartbeat loop sees the flag and sends

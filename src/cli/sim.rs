@@ -51,9 +51,8 @@ pub struct EvalArgs {
     /// Report folder: sim.json, sim.md, success_vs_latency.svg.
     #[arg(long, default_value = "reports/sim")]
     out: PathBuf,
-    /// llama.cpp threads for GGUF policies (default: all cores).
-    #[arg(long)]
-    threads: Option<usize>,
+    #[command(flatten)]
+    engine: super::policy_args::EngineArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -110,7 +109,7 @@ pub fn run(a: SimArgs) -> anyhow::Result<ExitCode> {
 }
 
 fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
-    use crate::sim::eval::{evaluate, latency_of, markdown, sweep_svg, SweepRow};
+    use crate::sim::eval::Sweep;
     let cfg = match (&a.world, &a.data) {
         (Some(w), _) => SimConfig::load(w)?,
         (None, Some(d)) => {
@@ -126,78 +125,35 @@ fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     if latencies.is_empty() {
         bail!("nothing to run: give --latency-ms or --measured");
     }
-    let mut policies: Vec<(String, Box<dyn crate::policy::Policy + Send>)> = Vec::new();
+    let mut policies = Vec::new();
     for p in &a.policy {
         let spec = crate::runtime::PolicySpec {
             model: p.clone(),
-            engine: crate::runtime::EngineOptions {
-                threads: a.threads,
-                ..Default::default()
-            },
+            engine: a.engine.options(),
             ..Default::default()
         };
         let policy =
             crate::runtime::open_policy(&spec).with_context(|| format!("loading policy {p}"))?;
         policies.push((p.clone(), policy));
     }
-    let runs = (policies.len() as u64 + 1) * latencies.len() as u64 * a.episodes;
+    let sweep = Sweep {
+        cfg: &cfg,
+        seed: a.seed,
+        episodes: a.episodes,
+        latencies,
+    };
+    let runs = (policies.len() as u64 + 1) * sweep.latencies.len() as u64 * a.episodes;
     let bar = ProgressBar::new(runs).with_style(
         ProgressStyle::with_template("{msg} {bar:40} {pos}/{len} episodes {elapsed} (eta {eta})")
             .expect("static template"),
     );
     let mut rows = Vec::new();
-    for &ms in &latencies {
-        bar.set_message(format!(
-            "expert @ {}",
-            ms.map_or("measured".into(), |m| format!("{m} ms"))
-        ));
-        let summary = evaluate(
-            &mut ExpertPolicy::new(&cfg),
-            &cfg,
-            a.seed,
-            a.episodes,
-            latency_of(ms),
-            &bar,
-        )?;
-        rows.push(SweepRow {
-            policy: "expert".into(),
-            latency_ms: ms,
-            summary,
-        });
-    }
+    sweep.run("expert", &mut ExpertPolicy::new(&cfg), &bar, &mut rows)?;
     for (name, policy) in policies.iter_mut() {
-        for &ms in &latencies {
-            bar.set_message(format!(
-                "{name} @ {}",
-                ms.map_or("measured".into(), |m| format!("{m} ms"))
-            ));
-            let summary = evaluate(
-                policy.as_mut(),
-                &cfg,
-                a.seed,
-                a.episodes,
-                latency_of(ms),
-                &bar,
-            )?;
-            rows.push(SweepRow {
-                policy: name.clone(),
-                latency_ms: ms,
-                summary,
-            });
-        }
+        sweep.run(name, policy.as_mut(), &bar, &mut rows)?;
     }
     bar.finish_and_clear();
-    std::fs::create_dir_all(&a.out).with_context(|| format!("create {}", a.out.display()))?;
-    let md = markdown(&rows, a.episodes, a.seed);
-    crate::fsutil::write_atomic(
-        &a.out.join("sim.json"),
-        serde_json::to_string_pretty(&rows)?.as_bytes(),
-    )?;
-    crate::fsutil::write_atomic(&a.out.join("sim.md"), md.as_bytes())?;
-    crate::fsutil::write_atomic(
-        &a.out.join("success_vs_latency.svg"),
-        sweep_svg(&rows).as_bytes(),
-    )?;
+    let md = sweep.write(&a.out, &rows)?;
     print!("{md}");
     println!("report: {}", a.out.display());
     Ok(ExitCode::SUCCESS)

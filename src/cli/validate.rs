@@ -1,11 +1,10 @@
 //! `litevla validate`: the action-drift gate between an FP32 reference and a candidate.
 //! Exit code 0 pass, 1 fail, 2 could not run; a report is written in every case.
 
+use super::policy_args::EngineArgs;
 use crate::data::{Dataset, Split};
-use crate::policy::Policy;
-use crate::runtime::{open_policy, EngineOptions, PolicySpec};
-use crate::validate::{frames, validate, write_report, Report, Subjects, Thresholds};
-use anyhow::Context;
+use crate::runtime::PolicySpec;
+use crate::validate::{frames, validate, write_report, Report, Specs, Thresholds};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -56,9 +55,8 @@ pub struct ValidateArgs {
     /// Report folder (report.json, report.md, plots, worst frames).
     #[arg(long, default_value = "reports/validate")]
     pub out: PathBuf,
-    /// llama.cpp threads (default: all cores).
-    #[arg(long)]
-    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub engine: EngineArgs,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -78,7 +76,7 @@ impl From<SplitArg> for Split {
 
 fn thresholds(a: &ValidateArgs) -> anyhow::Result<Thresholds> {
     let mut t = match &a.thresholds {
-        Some(p) => Thresholds::load_any(p)?,
+        Some(p) => Thresholds::load(p)?,
         None => Thresholds::default(),
     };
     if let Some(p) = a.max_disagreement {
@@ -142,62 +140,29 @@ fn gate(
     t: &Thresholds,
     split: Split,
 ) -> anyhow::Result<(Report, crate::validate::Pair)> {
-    let engine = EngineOptions {
-        threads: a.threads,
+    let engine = a.engine.options();
+    let spec = |model: String, adapter: Option<PathBuf>, mmproj: Option<PathBuf>| PolicySpec {
+        model,
+        adapter,
+        mmproj,
+        engine: engine.clone(),
         ..Default::default()
     };
-    let open = |model: &str, adapter: Option<PathBuf>, mmproj: Option<PathBuf>| {
-        let spec = PolicySpec {
-            model: model.to_string(),
-            adapter,
-            mmproj,
-            engine: engine.clone(),
-            ..Default::default()
-        };
-        open_policy(&spec).with_context(|| format!("loading {model}"))
+    let specs = Specs {
+        reference: spec(a.reference.clone(), a.reference_adapter.clone(), None),
+        candidate: spec(a.candidate.clone(), None, a.mmproj.clone()),
+        f32_gguf: f32_path(a).map(|p| spec(p.display().to_string(), None, None)),
     };
     let ds = Dataset::open(&a.data)?;
     let frames = frames(&ds, split, a.stride, a.max_frames)?;
-    let mut reference = open(&a.reference, a.reference_adapter.clone(), None)?;
-    let contract = reference
-        .contract()
-        .cloned()
-        .context("the reference policy has no action contract")?;
-    let mut candidate = open(&a.candidate, None, a.mmproj.clone())?;
-    // Both must speak the same action language, or no comparison means anything.
-    let cand_contract = candidate
-        .contract()
-        .context("the candidate policy has no action contract")?;
-    contract.ensure_same(cand_contract, &a.candidate)?;
-    let f32_file = f32_path(a);
-    let mut f32_policy = match &f32_file {
-        Some(p) => {
-            let pol = open(&p.display().to_string(), None, None)?;
-            if let Some(c) = pol.contract() {
-                contract.ensure_same(c, &p.display().to_string())?;
-            }
-            Some(pol)
-        }
-        None => None,
-    };
-    let codec = contract.codec()?;
     let bar = ProgressBar::new(frames.len() as u64).with_style(
         ProgressStyle::with_template("validate {bar:40} {pos}/{len} frames {elapsed} (eta {eta})")
             .expect("static template"),
     );
-    let f32_name = f32_file.as_ref().map(|p| p.display().to_string());
-    let subjects = Subjects {
-        reference: (&a.reference, reference.as_mut() as &mut dyn Policy),
-        candidate: (&a.candidate, candidate.as_mut() as &mut dyn Policy),
-        f32_gguf: match (&f32_name, f32_policy.as_mut()) {
-            (Some(n), Some(p)) => Some((n.as_str(), p.as_mut() as &mut dyn Policy)),
-            _ => None,
-        },
-    };
     let data = a.data.display().to_string();
-    let (report, decisions) = validate(subjects, &frames, codec.as_ref(), t, (&data, split), &bar)?;
+    let out = validate(&specs, &frames, t, (&data, split), &bar)?;
     bar.finish_and_clear();
-    Ok((report, decisions))
+    Ok(out)
 }
 
 fn print_summary(r: &Report, out: &Path) {

@@ -77,17 +77,11 @@ impl SmolVlm {
             .forward(&self.vision.forward(pixel_values, mode)?)
     }
 
-    /// Image features for one preprocessed frame. With a 1x1 grid the overview is the tile's
-    /// exact pixels (the processor passes a tile-sized image through unchanged), so the tower
-    /// runs once and its output serves both slots.
+    /// Image features for one preprocessed frame: the tower runs on [`unique_tiles`] and
+    /// [`fill_slots`] spreads its output over the frame's image slots.
     pub fn frame_features(&self, pixels: &PixelValues, mode: Mode) -> Result<Tensor> {
-        // Pixels are made on the CPU; a no-op unless the model lives on a GPU.
-        let t = &pixels.tensor.to_device(self.text.device())?;
-        if pixels.grid.rows * pixels.grid.cols == 1 && t.dim(0)? == 2 {
-            let one = self.image_features(&t.narrow(0, 0, 1)?, mode)?;
-            return Tensor::cat(&[&one, &one], 0);
-        }
-        self.image_features(t, mode)
+        let f = self.image_features(&unique_tiles(pixels)?, mode)?;
+        fill_slots(f, pixels.tensor.dim(0)?)
     }
 
     /// Token embeddings with the k-th `<image>` position replaced by the k-th image feature
@@ -138,6 +132,25 @@ impl SmolVlm {
         };
         self.text.forward_embeds(&embeds, cache, mode)
     }
+}
+
+/// The distinct tiles of a frame. With a 1x1 grid the overview is the tile's exact pixels
+/// (the processor passes a tile-sized image through unchanged), so there is one.
+pub fn unique_tiles(pixels: &PixelValues) -> Result<Tensor> {
+    let t = &pixels.tensor;
+    if pixels.grid.rows * pixels.grid.cols == 1 && t.dim(0)? == 2 {
+        return t.narrow(0, 0, 1);
+    }
+    Ok(t.clone())
+}
+
+/// Per-slot rows (`slots`, ..) from the rows of [`unique_tiles`]: one tile's output serves
+/// every slot, else there is one row per slot already.
+pub fn fill_slots(per_tile: Tensor, slots: usize) -> Result<Tensor> {
+    if per_tile.dim(0)? == slots {
+        return Ok(per_tile);
+    }
+    Tensor::cat(&vec![&per_tile; slots], 0)
 }
 
 #[cfg(test)]

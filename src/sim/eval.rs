@@ -45,6 +45,61 @@ pub fn evaluate<P: SimPolicy + ?Sized>(
     Ok(summarize(&results))
 }
 
+/// One sweep: the same seeded worlds at each latency for every policy run through it.
+pub struct Sweep<'a> {
+    pub cfg: &'a SimConfig,
+    pub seed: u64,
+    pub episodes: u64,
+    /// Injected latencies in ms; `None` for the policy's measured wall time.
+    pub latencies: Vec<Option<u64>>,
+}
+
+impl Sweep<'_> {
+    /// Runs `policy` at every latency and appends one row per latency.
+    pub fn run<P: SimPolicy + ?Sized>(
+        &self,
+        name: &str,
+        policy: &mut P,
+        bar: &ProgressBar,
+        rows: &mut Vec<SweepRow>,
+    ) -> Result<()> {
+        for &ms in &self.latencies {
+            bar.set_message(format!(
+                "{name} @ {}",
+                ms.map_or("measured".into(), |m| format!("{m} ms"))
+            ));
+            let summary = evaluate(
+                policy,
+                self.cfg,
+                self.seed,
+                self.episodes,
+                latency_of(ms),
+                bar,
+            )?;
+            rows.push(SweepRow {
+                policy: name.into(),
+                latency_ms: ms,
+                summary,
+            });
+        }
+        Ok(())
+    }
+
+    /// `sim.json`, `sim.md` and `success_vs_latency.svg` in `dir`; returns the Markdown.
+    pub fn write(&self, dir: &std::path::Path, rows: &[SweepRow]) -> Result<String> {
+        std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
+        let md = markdown(rows, self.episodes, self.seed);
+        let json = serde_json::to_string_pretty(rows).expect("rows serialize");
+        crate::fsutil::write_atomic(&dir.join("sim.json"), json.as_bytes())?;
+        crate::fsutil::write_atomic(&dir.join("sim.md"), md.as_bytes())?;
+        crate::fsutil::write_atomic(
+            &dir.join("success_vs_latency.svg"),
+            sweep_svg(rows).as_bytes(),
+        )?;
+        Ok(md)
+    }
+}
+
 /// The latency to run at: a fixed injection, or `None` for measured.
 pub fn latency_of(ms: Option<u64>) -> Latency {
     match ms {
@@ -121,29 +176,29 @@ mod tests {
     #[test]
     fn expert_degrades_with_latency_and_the_plot_has_one_point_per_row() {
         let cfg = SimConfig::default();
+        let sweep = Sweep {
+            cfg: &cfg,
+            seed: 7,
+            episodes: 6,
+            latencies: vec![Some(0), Some(1000)],
+        };
         let mut rows = Vec::new();
-        for ms in [0, 1000] {
-            let summary = evaluate(
+        sweep
+            .run(
+                "expert",
                 &mut ExpertPolicy::new(&cfg),
-                &cfg,
-                7,
-                6,
-                latency_of(Some(ms)),
                 &ProgressBar::hidden(),
+                &mut rows,
             )
             .unwrap();
-            rows.push(SweepRow {
-                policy: "expert".into(),
-                latency_ms: Some(ms),
-                summary,
-            });
-        }
         assert_eq!(rows[0].summary.episodes, 6);
         assert!(rows[0].summary.success_rate >= rows[1].summary.success_rate);
         assert!(rows[0].summary.success_rate > 0.8, "{:?}", rows[0].summary);
         let svg = sweep_svg(&rows);
         assert_eq!(svg.matches("<circle").count(), 2);
-        let md = markdown(&rows, 6, 7);
+        let dir = tempfile::tempdir().unwrap();
+        let md = sweep.write(dir.path(), &rows).unwrap();
+        assert!(dir.path().join("sim.json").is_file() && dir.path().join("sim.md").is_file());
         assert_eq!(md.lines().filter(|l| l.starts_with("| expert")).count(), 2);
         assert!(md.contains("| 1000 ms |"));
     }

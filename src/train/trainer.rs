@@ -7,6 +7,7 @@ use crate::action::{Action, ActionCodec, ActionContract, DIMS};
 use crate::data::{ActionStats, Dataset, Split};
 use crate::model::generate::greedy_among;
 use crate::model::lora::{LoraAdapter, LoraConfig};
+use crate::model::smolvlm::{fill_slots, unique_tiles};
 use crate::model::{LoadedModel, Mode};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
@@ -25,7 +26,8 @@ pub(crate) struct Example {
     pub(crate) ids: Vec<u32>,
     pub(crate) n_prompt: usize,
     pub(crate) n_target: usize,
-    /// What [`Cached`] says: connector output, tower output, or the unique pixel tiles.
+    /// At the [`Cached`] level, for the frame's unique tiles only: connector output, tower
+    /// output, or pixels.
     pub(crate) features: Tensor,
     /// Image slots in the prompt (tiles + overview).
     pub(crate) slots: usize,
@@ -290,25 +292,6 @@ struct FeatureCache {
     level: Cached,
 }
 
-/// The unique tiles of a frame: a 1x1 grid's overview equals its tile, so the tower runs once
-/// on it (as `SmolVlm::frame_features` does) and its output serves both image slots.
-fn unique_tiles(pixels: &crate::model::image::PixelValues) -> Result<Tensor> {
-    let t = &pixels.tensor;
-    if pixels.grid.rows * pixels.grid.cols == 1 && t.dim(0)? == 2 {
-        return Ok(t.narrow(0, 0, 1)?);
-    }
-    Ok(t.clone())
-}
-
-/// Per-slot tower output for `tiles` from [`unique_tiles`] (`slots` image slots).
-fn tower_slots(lm: &LoadedModel, tiles: &Tensor, slots: usize, mode: Mode) -> Result<Tensor> {
-    let f = lm.model.vision.forward(tiles, mode)?;
-    if f.dim(0)? == slots {
-        return Ok(f);
-    }
-    Ok(Tensor::cat(&vec![&f; slots], 0)?)
-}
-
 fn prepare(
     lm: &LoadedModel,
     ds: &Dataset,
@@ -342,13 +325,12 @@ fn prepare(
         let features = match cache.map.get(&key) {
             Some(f) => f.clone(),
             None => {
+                // Only the frame's unique tiles are cached; `target_logits` fills the slots.
+                let tiles = unique_tiles(&enc.pixels)?;
                 let f = match level {
-                    Cached::Connector => lm.model.frame_features(&enc.pixels, Mode::Infer)?,
-                    Cached::Tower => {
-                        let slots = enc.pixels.tensor.dim(0)?;
-                        tower_slots(lm, &unique_tiles(&enc.pixels)?, slots, Mode::Infer)?
-                    }
-                    Cached::Pixels => unique_tiles(&enc.pixels)?,
+                    Cached::Connector => lm.model.image_features(&tiles, Mode::Infer)?,
+                    Cached::Tower => lm.model.vision.forward(&tiles, Mode::Infer)?,
+                    Cached::Pixels => tiles,
                 }
                 .detach();
                 cache.computed += 1;
@@ -379,15 +361,12 @@ fn prepare(
 fn target_logits(lm: &LoadedModel, ex: &Example, mode: Mode, level: Cached) -> Result<Tensor> {
     let ids = Tensor::new(ex.ids.as_slice(), lm.model.text.device())?.unsqueeze(0)?;
     let mut kv = lm.model.text.new_cache();
-    let features = match level {
+    let per_tile = match level {
         Cached::Connector => ex.features.clone(),
         Cached::Tower => lm.model.connector.forward(&ex.features)?,
-        Cached::Pixels => {
-            lm.model
-                .connector
-                .forward(&tower_slots(lm, &ex.features, ex.slots, mode)?)?
-        }
+        Cached::Pixels => lm.model.image_features(&ex.features, mode)?,
     };
+    let features = fill_slots(per_tile, ex.slots)?;
     let h = lm.model.forward(&ids, Some(&features), &mut kv, mode)?;
     // Only the supervised rows reach lm_head (position p predicts token p + 1).
     let sup = h.squeeze(0)?.narrow(0, ex.n_prompt - 1, ex.n_target)?;

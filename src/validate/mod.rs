@@ -8,6 +8,7 @@ pub use report::write_report;
 use crate::action::{Action, ActionCodec, DIMS};
 use crate::data::{Dataset, Split};
 use crate::policy::{Decision, Policy};
+use crate::runtime::{open_policy, PolicySpec};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
@@ -75,13 +76,8 @@ impl Default for Thresholds {
 }
 
 impl Thresholds {
-    pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        Self::from_toml(&text, &path.display().to_string())
-    }
-
     /// A thresholds file, or a recipe whose `[validate]` table holds them.
-    pub fn load_any(path: &Path) -> Result<Self> {
+    pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let origin = path.display().to_string();
         let doc: toml::Table = toml::from_str(&text).map_err(|e| Error::Config {
@@ -456,36 +452,58 @@ impl Report {
     }
 }
 
-/// Inputs of one validation, named for the report.
-pub struct Subjects<'a> {
-    pub reference: (&'a str, &'a mut dyn Policy),
-    pub candidate: (&'a str, &'a mut dyn Policy),
+/// What one validation runs, each loaded through [`open_policy`].
+pub struct Specs {
+    pub reference: PolicySpec,
+    pub candidate: PolicySpec,
     /// The F32 GGUF of the same model, for stage attribution.
-    pub f32_gguf: Option<(&'a str, &'a mut dyn Policy)>,
+    pub f32_gguf: Option<PolicySpec>,
 }
 
 /// The reference's and the candidate's decisions, frame by frame.
 pub type Pair = (Vec<Decision>, Vec<Decision>);
 
-/// Runs every subject on `frames` and judges the candidate; also returns the decisions.
+/// Loads the policies (every one must use the reference's action contract, else nothing is
+/// compared), runs them on `frames` and judges the candidate; also returns the decisions.
 pub fn validate(
-    subjects: Subjects<'_>,
+    specs: &Specs,
     frames: &[ValFrame],
-    codec: &dyn ActionCodec,
     thresholds: &Thresholds,
     data: (&str, Split),
     bar: &ProgressBar,
 ) -> Result<(Report, Pair)> {
-    let (rn, cn) = (
-        subjects.reference.0.to_string(),
-        subjects.candidate.0.to_string(),
-    );
-    let fname = subjects.f32_gguf.as_ref().map(|s| s.0.to_string());
-    let mut list: Vec<(&str, &mut dyn Policy)> = vec![subjects.reference, subjects.candidate];
-    if let Some(s) = subjects.f32_gguf {
-        list.push(s);
+    let open = |s: &PolicySpec| {
+        open_policy(s).map_err(|e| Error::Invalid(format!("loading {}: {e}", s.model)))
+    };
+    let mut policies = vec![open(&specs.reference)?, open(&specs.candidate)?];
+    if let Some(f) = &specs.f32_gguf {
+        policies.push(open(f)?);
     }
+    let contract = policies[0].contract().cloned().ok_or_else(|| {
+        Error::Contract(format!("{} has no action contract", specs.reference.model))
+    })?;
+    let names: Vec<&str> = [&specs.reference, &specs.candidate]
+        .into_iter()
+        .chain(&specs.f32_gguf)
+        .map(|s| s.model.as_str())
+        .collect();
+    for (p, name) in policies.iter().zip(&names).skip(1) {
+        let c = p
+            .contract()
+            .ok_or_else(|| Error::Contract(format!("{name} has no action contract")))?;
+        contract.ensure_same(c, name)?;
+    }
+    let codec = contract.codec()?;
+    let codec = codec.as_ref();
+    let (rn, cn) = (names[0].to_string(), names[1].to_string());
+    let fname = names.get(2).map(|s| s.to_string());
+    let mut list: Vec<(&str, &mut dyn Policy)> = names
+        .iter()
+        .copied()
+        .zip(policies.iter_mut().map(|p| p.as_mut() as &mut dyn Policy))
+        .collect();
     let mut decisions = run_policies(&mut list, frames, bar)?;
+    drop(list);
     let (r, c) = (&decisions[0], &decisions[1]);
     let d = drift((&rn, r), (&cn, c), codec);
     let mut quality_rows = vec![

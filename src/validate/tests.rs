@@ -180,6 +180,13 @@ fn thresholds_reject_unknown_dimensions_and_bad_fractions() {
     .unwrap();
     let t = Thresholds::load(&p).unwrap();
     assert_eq!(t.max_disagreement, 0.2);
+    // The same table inside a recipe.
+    let recipe = dir.path().join("r.toml");
+    let body = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("[max_abs_error]", "[validate.max_abs_error]");
+    std::fs::write(&recipe, format!("base_model = \"x\"\n[validate]\n{body}")).unwrap();
+    assert_eq!(Thresholds::load(&recipe).unwrap(), t);
     assert_eq!(t.max_abs_error["angular_z"], 0.3);
     assert_eq!(t.max_abs_error["linear_x"], 0.05);
 }
