@@ -4,7 +4,7 @@
 
 use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
-use crate::model::scaffold::{write_scaffold, Preset, WeightDtype};
+use crate::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
 use crate::runtime::{open_policy, PolicySpec};
 use crate::sim::eval::{Sweep, SweepRow};
 use crate::sim::synth::{synthesize, SynthOptions};
@@ -31,7 +31,6 @@ pub struct DemoOptions {
     pub force: bool,
     pub episodes: u64,
     pub train_steps: u64,
-    pub validate_max_frames: usize,
     pub sim_episodes: u64,
     pub sim_latencies_ms: Vec<u64>,
     pub bench_runs: usize,
@@ -45,8 +44,7 @@ impl DemoOptions {
                 quick,
                 force,
                 episodes: 16,
-                train_steps: 60,
-                validate_max_frames: 60,
+                train_steps: 80,
                 sim_episodes: 2,
                 sim_latencies_ms: vec![0, 500],
                 bench_runs: 5,
@@ -58,7 +56,6 @@ impl DemoOptions {
                 force,
                 episodes: 40,
                 train_steps: 200,
-                validate_max_frames: 0,
                 sim_episodes: 10,
                 sim_latencies_ms: vec![0, 150, 500, 1000],
                 bench_runs: 30,
@@ -286,10 +283,20 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
 
     r.stage(
         "scaffold",
-        "tiny seed 0 f32",
+        "tiny seed 0 f32 fan-in",
         &[],
         std::slice::from_ref(&base),
-        || write_scaffold(Preset::Tiny, &base, 0, WeightDtype::F32, &hidden(), true),
+        || {
+            write_scaffold_with(
+                Preset::Tiny,
+                &base,
+                0,
+                WeightDtype::F32,
+                InitScheme::FanIn,
+                &hidden(),
+                true,
+            )
+        },
     )?;
     let synth_params = format!(
         "{} episodes seed 0 val 0.2\n{}",
@@ -395,12 +402,12 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         ..Default::default()
     };
     let ds = crate::data::Dataset::open(&data)?;
-    let frames = validate::frames(&ds, crate::data::Split::Val, 1, opts.validate_max_frames)?;
+    let frames = validate::frames(&ds, crate::data::Split::Val, 1, 0)?;
     let mut reports_by_quant = BTreeMap::new();
     for q in QUANTS {
         let (text, mmproj) = files[&q].clone();
         let dir = reports.join(format!("validate-{}", q.suffix()));
-        let params = format!("{:?} {}", thresholds, opts.validate_max_frames);
+        let params = format!("{thresholds:?} all val frames");
         let f32_text = files[&Quant::F32].0.clone();
         let inputs: Vec<&Path> = vec![&merged, &text, &mmproj, &data];
         r.stage(

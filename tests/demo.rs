@@ -16,6 +16,42 @@ fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
+/// Every element of every LoRA A and B of the demo's adapter differs from the recipe's seeded
+/// initialization (B starts at zero, A at PEFT's kaiming-uniform draw).
+fn every_lora_parameter_moved(out: &Path) {
+    use candle_core::{DType, Device};
+    let recipe = litevla::train::Recipe::parse(litevla::train::recipe::DEMO, "demo", &[]).unwrap();
+    let base = out.join("checkpoints/tiny-base");
+    let base = base.to_str().unwrap();
+    let mut lm = litevla::model::LoadedModel::load(base, &Device::Cpu).unwrap();
+    let cfg = recipe.lora.config(base).unwrap();
+    let init = litevla::model::lora::LoraAdapter::init(&mut lm.model, cfg, recipe.seed)
+        .unwrap()
+        .tensors();
+    let file = out.join("checkpoints/demo/adapter/adapter_model.safetensors");
+    let trained = candle_core::safetensors::load(&file, &Device::Cpu).unwrap();
+    let mut names: Vec<_> = trained.keys().collect();
+    names.sort();
+    let mut want: Vec<_> = init.keys().collect();
+    want.sort();
+    assert_eq!(names, want);
+    for (name, t0) in &init {
+        let same = t0
+            .eq(&trained[name])
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(
+            same, 0.0,
+            "{name}: {same} elements still at their initial value"
+        );
+    }
+}
+
 #[test]
 fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     let tmp = tempfile::tempdir().unwrap();
@@ -83,6 +119,22 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         let v = fp32[k].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&v), "{k} {v}");
     }
+    // The learning proof of the embedded recipe on held-out episodes: at least half the gain
+    // measured on this machine (token accuracy 0.81 vs the constant's 0.61, linear MAE 0.034
+    // vs 0.206 m/s, seeds 0 and 1 alike; docs/recipes.md). Angular velocity is not learned at
+    // this size and is not asserted.
+    let f = |v: &serde_json::Value| v.as_f64().unwrap();
+    let (acc, acc0) = (
+        f(&fp32["token_accuracy"]),
+        f(&fp32["baseline_token_accuracy"]),
+    );
+    assert!(
+        acc >= acc0 + 0.10,
+        "token accuracy {acc} vs constant {acc0}"
+    );
+    let (mae, mae0) = (f(&fp32["mae"][0]), f(&fp32["baseline_mae"][0]));
+    assert!(mae <= 0.5 * mae0, "linear_x MAE {mae} vs constant {mae0}");
+    every_lora_parameter_moved(&out);
     // The F32 GGUF drives exactly like candle; the gate passes F32 and Q8_0.
     assert_eq!(table[2]["agreement_with_fp32"].as_f64(), Some(1.0));
     assert_eq!(table[2]["gate"], true);

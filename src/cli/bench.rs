@@ -88,13 +88,11 @@ fn progress_bar(what: &'static str) -> ProgressBar {
     )
 }
 
-/// The checkpoint the GGUF was exported from, per the `NAME.manifest.json` export wrote beside
-/// it (one per NAME, whatever the quant).
+/// The checkpoint the GGUF was exported from, per the manifest export wrote beside it.
 fn manifest_source(text: &Path) -> Option<String> {
-    let name = crate::runtime::export_name(text);
-    let path = text.with_file_name(format!("{name}.manifest.json"));
-    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
-    m["source"].as_str().map(String::from)
+    crate::runtime::export_manifest(text)?["source"]
+        .as_str()
+        .map(String::from)
 }
 
 pub fn run(a: BenchArgs) -> Result<ExitCode> {

@@ -1,6 +1,8 @@
 //! `litevla scaffold`: write a random-init SmolVLM checkpoint in HF layout.
 
-use crate::model::scaffold::{parameter_count, write_scaffold, Preset, WeightDtype};
+use crate::model::scaffold::{
+    parameter_count, write_scaffold_with, InitScheme, Preset, WeightDtype,
+};
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -21,6 +23,10 @@ pub struct ScaffoldArgs {
     /// Storage dtype of the weights.
     #[arg(long, value_enum, default_value_t = WeightDtype::F32)]
     pub dtype: WeightDtype,
+    /// How weights are drawn: `hf` (N(0, initializer_range), transformers' own) or `fan-in`
+    /// (variance-preserving; the demo's base, see docs/recipes.md).
+    #[arg(long, value_enum, default_value_t = InitScheme::Hf)]
+    pub init: InitScheme,
     /// Replace a non-empty output directory.
     #[arg(long)]
     pub force: bool,
@@ -33,11 +39,12 @@ pub fn run(args: ScaffoldArgs) -> anyhow::Result<ExitCode> {
             .expect("valid template")
             .progress_chars("=> "),
     );
-    write_scaffold(
+    write_scaffold_with(
         args.preset,
         &args.out,
         args.seed,
         args.dtype,
+        args.init,
         &bar,
         args.force,
     )
@@ -50,11 +57,12 @@ pub fn run(args: ScaffoldArgs) -> anyhow::Result<ExitCode> {
     })?;
     bar.finish_and_clear();
     println!(
-        "wrote {} ({} parameters, {:?}, seed {}) to {} in {:.1}s",
+        "wrote {} ({} parameters, {:?}, seed {}, {} init) to {} in {:.1}s",
         args.preset.name(),
         parameter_count(&args.preset.config()),
         args.dtype,
         args.seed,
+        args.init.name(),
         args.out.display(),
         start.elapsed().as_secs_f64()
     );

@@ -373,7 +373,7 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         contract: contract.map(|c| c.to_json()),
         seconds: t0.elapsed().as_secs_f64(),
     };
-    let manifest_path = opts.out_dir.join(format!("{name}.manifest.json"));
+    let manifest_path = crate::runtime::manifest_path(&text_path);
     let json = serde_json::to_string_pretty(&manifest)
         .map_err(|e| Error::Invalid(format!("manifest: {e}")))?;
     crate::fsutil::write_atomic(&manifest_path, json.as_bytes())?;

@@ -207,6 +207,48 @@ impl Init {
     }
 }
 
+/// How the weights of a scaffold are drawn (`litevla scaffold --init`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum InitScheme {
+    /// HF's: every weight and embedding N(0, initializer_range). What the parity fixtures use.
+    #[default]
+    Hf,
+    /// Variance-preserving: linear and conv weights N(0, 1/fan_in), token embeddings N(0, 1),
+    /// vision position embeddings N(0, 0.5) (the scale of the patch embeddings' output). A
+    /// stand-in for a pretrained base: with `hf` the tiny model's text embeddings (0.02) drown
+    /// under the image tokens (~1), every answer position sees the same average and LoRA can
+    /// only learn the marginal (docs/recipes.md); here a token's identity and the image both
+    /// reach the answer positions.
+    FanIn,
+}
+
+impl InitScheme {
+    pub fn name(self) -> &'static str {
+        match self {
+            InitScheme::Hf => "hf",
+            InitScheme::FanIn => "fan-in",
+        }
+    }
+
+    /// The initialization of `spec` under this scheme (biases and norms are the same in both).
+    fn init(self, spec: &TensorSpec) -> Init {
+        match (self, spec.init) {
+            (InitScheme::FanIn, Init::Normal(_)) => {
+                let std = if spec.name.ends_with("embed_tokens.weight") {
+                    1.0
+                } else if spec.name.ends_with("position_embedding.weight") {
+                    0.5
+                } else {
+                    let fan_in: usize = spec.shape[1..].iter().product();
+                    1.0 / (fan_in as f32).sqrt()
+                };
+                Init::Normal(std)
+            }
+            (_, init) => init,
+        }
+    }
+}
+
 /// One tensor of the checkpoint: its HF name, shape and initialization.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TensorSpec {
@@ -355,6 +397,7 @@ fn tensor_key(seed: u64, name: &str) -> [u8; 32] {
 /// tensor is in memory at a time.
 struct LazyTensor<'a> {
     spec: &'a TensorSpec,
+    init: Init,
     key: [u8; 32],
     dtype: WeightDtype,
     progress: &'a ProgressBar,
@@ -367,7 +410,7 @@ impl LazyTensor<'_> {
         let size = self.dtype.size();
         for chunk in out.chunks_exact_mut(size) {
             let z: f32 = StandardNormal.sample(&mut rng);
-            let x = self.spec.init.apply(z);
+            let x = self.init.apply(z);
             match self.dtype {
                 WeightDtype::F32 => chunk.copy_from_slice(&x.to_le_bytes()),
                 WeightDtype::Bf16 => chunk.copy_from_slice(&half::bf16::from_f32(x).to_le_bytes()),
@@ -423,6 +466,7 @@ fn write_weights(
     path: &Path,
     seed: u64,
     dtype: WeightDtype,
+    scheme: InitScheme,
     progress: &ProgressBar,
 ) -> Result<()> {
     let inventory = tensor_inventory(cfg);
@@ -432,6 +476,7 @@ fn write_weights(
     let tensors = inventory.iter().map(|spec| {
         let view = LazyTensor {
             spec,
+            init: scheme.init(spec),
             key: tensor_key(seed, &spec.name),
             dtype,
             progress,
@@ -439,7 +484,12 @@ fn write_weights(
         (spec.name.clone(), view)
     });
     // transformers refuses safetensors without a "format" it knows.
-    let metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
+    let mut metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
+    // Only a non-default scheme is recorded: HF-init files stay byte-identical to the ones the
+    // committed fixtures were made from (their sha256 is checked).
+    if scheme != InitScheme::Hf {
+        metadata.insert("litevla.init".into(), scheme.name().into());
+    }
     safetensors::tensor::serialize_to_file(tensors, Some(metadata), path).map_err(|e| {
         Error::Tensor {
             path: path.display().to_string(),
@@ -630,14 +680,36 @@ fn write_json(dir: &Path, name: &str, value: &Value) -> Result<()> {
     write_text(dir, name, &(text + "\n"))
 }
 
-/// Write a random-init checkpoint of `preset` into `out_dir`, atomically: everything goes to a
-/// staging directory beside it that is renamed into place at the end. An existing non-empty
-/// `out_dir` is refused unless `force`, in which case it is replaced as a whole.
+/// Write a random-init checkpoint of `preset` (HF's init) into `out_dir`; see
+/// [`write_scaffold_with`].
 pub fn write_scaffold(
     preset: Preset,
     out_dir: &Path,
     seed: u64,
     dtype: WeightDtype,
+    progress: &ProgressBar,
+    force: bool,
+) -> Result<()> {
+    write_scaffold_with(
+        preset,
+        out_dir,
+        seed,
+        dtype,
+        InitScheme::Hf,
+        progress,
+        force,
+    )
+}
+
+/// Write a random-init checkpoint of `preset` into `out_dir`, atomically: everything goes to a
+/// staging directory beside it that is renamed into place at the end. An existing non-empty
+/// `out_dir` is refused unless `force`, in which case it is replaced as a whole.
+pub fn write_scaffold_with(
+    preset: Preset,
+    out_dir: &Path,
+    seed: u64,
+    dtype: WeightDtype,
+    init: InitScheme,
     progress: &ProgressBar,
     force: bool,
 ) -> Result<()> {
@@ -677,7 +749,7 @@ pub fn write_scaffold(
     write_json(dir, "processor_config.json", &processor_config_json(&cfg))?;
     write_json(dir, "generation_config.json", &generation_config_json(&cfg))?;
     let weights = dir.join("model.safetensors");
-    write_weights(&cfg, &weights, seed, dtype, progress)?;
+    write_weights(&cfg, &weights, seed, dtype, init, progress)?;
     // The safetensors writer goes through a 0600 temp file; give it the mode the other files got.
     let mode = std::fs::metadata(dir.join("config.json"))
         .map_err(|e| Error::io(dir, e))?
@@ -731,6 +803,7 @@ mod tests {
         let bar = ProgressBar::hidden();
         let t = LazyTensor {
             spec: &spec,
+            init: spec.init,
             key: tensor_key(7, "x"),
             dtype: WeightDtype::F32,
             progress: &bar,
@@ -750,6 +823,42 @@ mod tests {
             "{mean} {var}"
         );
         assert_eq!(bar.position(), spec.numel() as u64);
+    }
+
+    #[test]
+    fn fan_in_init_scales_weights_by_fan_in_and_keeps_biases_and_norms() {
+        let cfg = Preset::Tiny.config();
+        let inv = tensor_inventory(&cfg);
+        let get = |suffix: &str| inv.iter().find(|s| s.name.ends_with(suffix)).unwrap();
+        let fan = InitScheme::FanIn;
+        let cases = [
+            (
+                "text_model.layers.0.mlp.down_proj.weight",
+                1.0 / 512f32.sqrt(),
+            ),
+            (
+                "vision_model.embeddings.patch_embedding.weight",
+                1.0 / 768f32.sqrt(),
+            ),
+            (
+                "connector.modality_projection.proj.weight",
+                1.0 / 4096f32.sqrt(),
+            ),
+            ("lm_head.weight", 1.0 / 256f32.sqrt()),
+            ("embed_tokens.weight", 1.0),
+            ("position_embedding.weight", 0.5),
+        ];
+        for (name, std) in cases {
+            assert_eq!(fan.init(get(name)), Init::Normal(std), "{name}");
+            assert_eq!(InitScheme::Hf.init(get(name)), get(name).init, "{name}");
+        }
+        for name in [
+            "post_layernorm.weight",
+            "post_layernorm.bias",
+            "norm.weight",
+        ] {
+            assert_eq!(fan.init(get(name)), get(name).init, "{name}");
+        }
     }
 
     #[test]

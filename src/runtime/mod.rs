@@ -98,7 +98,8 @@ impl PolicySpec {
 
     /// The mmproj the GGUF branch loads: `mmproj` if given; else what `litevla export` writes
     /// beside `NAME-<quant>.gguf`, `mmproj-NAME-<mmproj quant>.gguf` (by default f16 for every
-    /// quantized text file): `mmproj-<file name>` when it exists, else the one such file.
+    /// quantized text file): `mmproj-<file name>` when it exists, else the one the export
+    /// manifest `NAME-<quant>.manifest.json` names, else the one such file.
     pub fn mmproj_path(&self) -> Result<PathBuf> {
         if let Some(p) = &self.mmproj {
             return Ok(p.clone());
@@ -108,6 +109,16 @@ impl PolicySpec {
         let same = text.with_file_name(format!("mmproj-{file}"));
         if same.is_file() {
             return Ok(same);
+        }
+        // The pair export wrote together, wherever the files were copied to.
+        if let Some(file) = export_manifest(text).and_then(|m| {
+            let p = PathBuf::from(m["mmproj"]["path"].as_str()?);
+            Some(p.file_name()?.to_owned())
+        }) {
+            let paired = text.with_file_name(file);
+            if paired.is_file() {
+                return Ok(paired);
+            }
         }
         let name = export_name(text);
         let found: Vec<PathBuf> = Quant::value_variants()
@@ -132,6 +143,16 @@ impl PolicySpec {
             ))),
         }
     }
+}
+
+/// Where `litevla export` writes the manifest of the text GGUF `text`: `NAME-<quant>.manifest.json`.
+pub fn manifest_path(text: &Path) -> PathBuf {
+    text.with_extension("manifest.json")
+}
+
+/// The export manifest beside the text GGUF `text`, when there is a readable one.
+pub fn export_manifest(text: &Path) -> Option<serde_json::Value> {
+    serde_json::from_str(&std::fs::read_to_string(manifest_path(text)).ok()?).ok()
 }
 
 /// `NAME` of an exported `NAME-<quant>.gguf` (the file stem when there is no quant suffix).
@@ -232,6 +253,11 @@ mod tests {
         touch("mmproj-m-f32.gguf");
         let err = spec("m-q4_k_m.gguf").mmproj_path().unwrap_err().to_string();
         assert!(err.contains("several"), "{err}");
+        // The export manifest names the pair (a path from the machine that exported it).
+        let manifest = r#"{"mmproj": {"path": "/elsewhere/export/mmproj-m-f16.gguf"}}"#;
+        std::fs::write(dir.path().join("m-q4_k_m.manifest.json"), manifest).unwrap();
+        let got = spec("m-q4_k_m.gguf").mmproj_path().unwrap();
+        assert_eq!(got, dir.path().join("mmproj-m-f16.gguf"));
         touch("mmproj-m-q4_k_m.gguf");
         let got = spec("m-q4_k_m.gguf").mmproj_path().unwrap();
         assert_eq!(

@@ -8,7 +8,7 @@ use super::optim::AdamW;
 use super::recipe::Recipe;
 use super::trainer::{batch_loss, clip, Cached, Example};
 use crate::action::{Action, ActionContract, Interval};
-use crate::model::lora::{LoraAdapter, LoraConfig, TargetModules};
+use crate::model::lora::{LoraAdapter, TargetModules};
 use crate::model::{ops, LoadedModel, Mode};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
@@ -116,15 +116,8 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
         slots: enc.pixels.tensor.dim(0)?,
         action: Action::from_array([0.2, -0.3]),
     };
-    let targets: TargetModules = recipe.lora.target_modules()?;
-    let lcfg = LoraConfig {
-        r: recipe.lora.r,
-        alpha: recipe.lora.alpha,
-        dropout: recipe.lora.dropout,
-        targets: targets.clone(),
-        base_model: opts.model.clone(),
-        use_rslora: false,
-    };
+    let lcfg = recipe.lora.config(&opts.model)?;
+    let targets = lcfg.targets.clone();
 
     progress.set_length(((opts.warmup + opts.steps) * (1 + opts.compare_composed as usize)) as u64);
     let run = |composed: bool, lm: &mut LoadedModel| -> Result<(StepTiming, usize)> {

@@ -59,6 +59,18 @@ impl LoraRecipe {
         Ok(TargetModules::any_of(&pats))
     }
 
+    /// The adapter this recipe attaches to `base_model` (PEFT's plain LoRA scaling).
+    pub fn config(&self, base_model: &str) -> Result<lora::LoraConfig> {
+        Ok(lora::LoraConfig {
+            r: self.r,
+            alpha: self.alpha,
+            dropout: self.dropout,
+            targets: self.target_modules()?,
+            base_model: base_model.to_string(),
+            use_rslora: false,
+        })
+    }
+
     /// Whether any target lies in the connector (then only the tower's outputs are cached).
     pub fn adapts_connector(&self) -> bool {
         self.targets

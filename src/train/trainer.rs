@@ -6,7 +6,7 @@ use super::recipe::Recipe;
 use crate::action::{Action, ActionCodec, ActionContract, DIMS};
 use crate::data::{ActionStats, Dataset, Split};
 use crate::model::generate::greedy_among;
-use crate::model::lora::{LoraAdapter, LoraConfig};
+use crate::model::lora::LoraAdapter;
 use crate::model::smolvlm::{fill_slots, unique_tiles};
 use crate::model::{LoadedModel, Mode};
 use crate::{Error, Result};
@@ -120,14 +120,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
         Some(stats.quantile_ranges()),
     )?;
     let codec = contract.codec()?;
-    let lcfg = LoraConfig {
-        r: recipe.lora.r,
-        alpha: recipe.lora.alpha,
-        dropout: recipe.lora.dropout,
-        targets: recipe.lora.target_modules()?,
-        base_model: recipe.base_model.clone(),
-        use_rslora: false,
-    };
+    let lcfg = recipe.lora.config(&recipe.base_model)?;
     let adapter = LoraAdapter::init(&mut lm.model, lcfg, recipe.seed)?;
     let vars = adapter.vars();
     let level = if recipe.lora.adapts_vision() {
