@@ -1,6 +1,7 @@
 //! `litevla demo --quick` end to end (the CI size), its run manifest and stage skipping, and
 //! the drift gate refusing damaged candidates made from the demo's own model.
 
+use litevla::export::quantize::type_name;
 use std::path::Path;
 use std::process::Command;
 
@@ -204,4 +205,168 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         "{md}"
     );
     assert_eq!(json(&report.join("report.json"))["verdict"]["pass"], false);
+
+    sensitivity_promotes_tensors_until_the_gate_passes(tmp.path(), &out);
+}
+
+fn export_tb(model: &str, out: &Path, args: &[&str]) {
+    let mut all = vec![
+        "export",
+        "--model",
+        model,
+        "--out",
+        out.to_str().unwrap(),
+        "--name",
+        "tb",
+    ];
+    all.extend(args);
+    let e = litevla(&all);
+    assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+}
+
+/// `validate --sensitivity` on the untrained base under the trained contract: random weights
+/// decide on tiny logit margins, so an all-Q2_K file fails the gate and the search has to
+/// promote tensors to Q8_0 until it passes.
+fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
+    let model = tmp.join("untrained-model");
+    std::fs::create_dir_all(&model).unwrap();
+    for e in std::fs::read_dir(demo.join("checkpoints/tiny-base")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), model.join(e.file_name())).unwrap();
+    }
+    let contract = demo.join("checkpoints/demo-merged/action_contract.json");
+    std::fs::copy(&contract, model.join("action_contract.json")).unwrap();
+    let (m, data) = (model.to_str().unwrap(), demo.join("data/demo"));
+    let f32_dir = tmp.join("untrained-f32");
+    export_tb(m, &f32_dir, &["--quant", "f32"]);
+    let sens = tmp.join("sensitivity");
+    let f32_text = f32_dir.join("tb-f32.gguf");
+    let frames = ["--data", data.to_str().unwrap(), "--max-frames", "6"];
+    let mut args = vec![
+        "validate",
+        "--sensitivity",
+        "--reference",
+        m,
+        "--f32",
+        f32_text.to_str().unwrap(),
+        "--type",
+        "q2_k",
+        "--out",
+        sens.to_str().unwrap(),
+    ];
+    args.extend(frames);
+    let run = litevla(&args);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert_eq!(
+        run.status.code(),
+        Some(0),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let s = json(&sens.join("sensitivity.json"));
+    let files = s["files"].as_array().unwrap();
+    let names: Vec<&str> = files.iter().map(|f| f["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["f32", "q8_0", "q4_k_m", "all q2_k"]);
+    let bytes = |c: &serde_json::Value| {
+        c["text_bytes"].as_u64().unwrap() + c["mmproj_bytes"].as_u64().unwrap()
+    };
+    // The F32 GGUF drives exactly like candle; the harsh base fails, so promotion is needed.
+    assert_eq!(files[0]["moved"]["disagreement"].as_f64(), Some(0.0));
+    assert_eq!(files[3]["pass"], false, "{stdout}");
+    let rec = &s["recommended"];
+    assert_eq!(rec["pass"], true);
+    assert!(bytes(rec) < bytes(&files[1]) && bytes(&files[1]) < bytes(&files[0]));
+    // The overrides promote the top-ranked tensors, in rank order, over the q2_k base.
+    let ov: Vec<&str> = rec["overrides"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| o.as_str().unwrap())
+        .collect();
+    let (last, promoted) = ov.split_last().unwrap();
+    assert_eq!(*last, ".*=q2_k");
+    assert!(!promoted.is_empty());
+    let groups = s["groups"].as_array().unwrap();
+    assert_eq!(
+        groups.len(),
+        29,
+        "2 text layers x 7 + embeddings + output, 2 vision layers x 6 + projector"
+    );
+    for (o, g) in promoted.iter().zip(groups) {
+        let t = g["tensor"].as_str().unwrap();
+        assert_eq!(*o, format!("^{}$=q8_0", regex::escape(t)));
+    }
+    // One fewer promoted tensor was tried and failed (the search's lower bound).
+    if promoted.len() > 1 {
+        let fewer = format!("top {} -> q8_0", promoted.len() - 1);
+        let tried = s["search"].as_array().unwrap();
+        assert!(
+            tried
+                .iter()
+                .any(|c| c["name"] == fewer.as_str() && c["pass"] == false),
+            "{stdout}"
+        );
+    }
+    // The written pair holds those types (read back with candle's GGUF reader).
+    let text = sens.join("tb-q4_k_m.gguf");
+    let mmproj = sens.join("mmproj-tb-q4_k_m.gguf");
+    for f in [&text, &mmproj] {
+        for (name, (ty, _)) in litevla::export::tensor_types(f).unwrap() {
+            let Some(g) = groups.iter().find(|g| g["tensor"] == name.as_str()) else {
+                continue;
+            };
+            let exact = format!("^{}$=", regex::escape(&name));
+            let want = if promoted.iter().any(|o| o.starts_with(&exact)) {
+                "q8_0"
+            } else {
+                g["ggml_type"].as_str().unwrap()
+            };
+            assert_eq!(type_name(ty), Some(want), "{name} in {}", f.display());
+        }
+    }
+    // The gate itself passes the recommended pair on the same frames.
+    let report = tmp.join("report-mixed");
+    let mut args = vec![
+        "validate",
+        "--reference",
+        m,
+        "--candidate",
+        text.to_str().unwrap(),
+        "--out",
+        report.to_str().unwrap(),
+    ];
+    args.extend(frames);
+    let v = litevla(&args);
+    assert_eq!(
+        v.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&v.stdout)
+    );
+    // One export command with the overrides file reproduces the pair byte for byte.
+    let repro = tmp.join("repro");
+    let overrides = sens.join("overrides.txt");
+    export_tb(
+        m,
+        &repro,
+        &[
+            "--quant",
+            "q4_k_m",
+            "--mmproj-quant",
+            "q4_k_m",
+            "--tensor-type-file",
+            overrides.to_str().unwrap(),
+        ],
+    );
+    for f in ["tb-q4_k_m.gguf", "mmproj-tb-q4_k_m.gguf"] {
+        assert!(
+            std::fs::read(repro.join(f)).unwrap() == std::fs::read(sens.join(f)).unwrap(),
+            "{f} differs from the sweep's"
+        );
+    }
+    let md = std::fs::read_to_string(sens.join("sensitivity.md")).unwrap();
+    assert!(
+        md.contains("**Recommended: top ") && md.contains("| all q2_k |"),
+        "{md}"
+    );
 }

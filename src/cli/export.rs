@@ -1,6 +1,6 @@
 //! `litevla export`: checkpoint -> GGUF text model + mmproj + manifest.
 
-use crate::export::{export, ExportOptions, Quant, TensorOverride};
+use crate::export::{export, read_overrides, ExportOptions, Quant, TensorOverride};
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::BTreeMap;
@@ -24,6 +24,10 @@ pub struct ExportArgs {
     /// PATTERN=TYPE: tensors whose GGUF name matches the regex get TYPE (q8_0, q4_k, q6_k, f16, ...).
     #[arg(long = "tensor-type", value_parser = parse_override)]
     pub tensor_type: Vec<TensorOverride>,
+    /// A file of PATTERN=TYPE lines (what `litevla validate --sensitivity` writes as
+    /// overrides.txt), applied after the `--tensor-type` flags; the first match wins.
+    #[arg(long)]
+    pub tensor_type_file: Option<PathBuf>,
     /// Base name of the files (default: the model folder's name).
     #[arg(long)]
     pub name: Option<String>,
@@ -45,13 +49,17 @@ pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
             .expect("valid template")
             .progress_chars("=> "),
     );
+    let mut overrides = a.tensor_type;
+    if let Some(f) = &a.tensor_type_file {
+        overrides.extend(read_overrides(f)?);
+    }
     let opts = ExportOptions {
         model: a.model.clone(),
         out_dir: a.out,
         name: a.name,
         quant: a.quant,
         mmproj_quant: a.mmproj_quant,
-        overrides: a.tensor_type,
+        overrides,
         contract: a.contract,
         threads: a.threads,
     };

@@ -4,11 +4,13 @@
 use super::policy_args::EngineArgs;
 use crate::data::{Dataset, Split};
 use crate::runtime::PolicySpec;
-use crate::validate::{frames, validate, write_report, Report, Specs, Thresholds};
+use crate::validate::{frames, validate, write_report, Report, Specs, Thresholds, ValFrame};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
+mod sensitivity;
 
 #[derive(Debug, Args)]
 pub struct ValidateArgs {
@@ -19,15 +21,26 @@ pub struct ValidateArgs {
     #[arg(long)]
     pub reference_adapter: Option<PathBuf>,
     /// The candidate: an exported text GGUF (or any policy `--reference` accepts).
-    #[arg(long)]
-    pub candidate: String,
-    /// The candidate's mmproj (default: the one export wrote beside it).
+    #[arg(long, required_unless_present = "sensitivity")]
+    pub candidate: Option<String>,
+    /// The candidate's mmproj (default: the one export wrote beside it); with
+    /// `--sensitivity`, the F32 file's.
     #[arg(long)]
     pub mmproj: Option<PathBuf>,
     /// An F32 GGUF of the same model, for stage attribution (conversion vs quantization).
     /// Default: `NAME-f32.gguf` beside the candidate, when it exists and is not the candidate.
-    #[arg(long)]
+    /// With `--sensitivity`: the quantizer's input (required; its mmproj beside it).
+    #[arg(long, required_if_eq("sensitivity", "true"))]
     pub f32: Option<PathBuf>,
+    /// Quantize one tensor at a time (the rest F32), rank the tensors by the drift each
+    /// causes, and write the `--tensor-type` overrides that bring a Q4_K_M export under the
+    /// thresholds at the smallest size (overrides.txt, sensitivity.md/json, the GGUF pair).
+    #[arg(long, conflicts_with = "candidate")]
+    pub sensitivity: bool,
+    /// With `--sensitivity`: the type of every tensor in the sweep and in the base the
+    /// promotions start from (q2_k, q4_k, ...); default: its type in llama.cpp's Q4_K_M mix.
+    #[arg(long = "type", requires = "sensitivity")]
+    pub group_type: Option<String>,
     /// Skip stage attribution even when an F32 GGUF is beside the candidate.
     #[arg(long)]
     pub no_f32: bool,
@@ -52,9 +65,10 @@ pub struct ValidateArgs {
     /// Largest p99 error of one dimension, `DIM=VALUE` in its unit (repeatable).
     #[arg(long)]
     pub max_abs_error: Vec<String>,
-    /// Report folder (report.json, report.md, plots, worst frames).
-    #[arg(long, default_value = "reports/validate")]
-    pub out: PathBuf,
+    /// Report folder (report.json, report.md, plots, worst frames); default
+    /// reports/validate, or reports/sensitivity with `--sensitivity`.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     #[command(flatten)]
     pub engine: EngineArgs,
 }
@@ -97,7 +111,7 @@ fn f32_path(a: &ValidateArgs) -> Option<PathBuf> {
     if let Some(p) = &a.f32 {
         return Some(p.clone());
     }
-    let cand = Path::new(&a.candidate);
+    let cand = Path::new(a.candidate.as_deref()?);
     cand.extension()
         .filter(|e| e.eq_ignore_ascii_case("gguf"))?;
     let base = crate::runtime::export_name(cand);
@@ -108,15 +122,20 @@ fn f32_path(a: &ValidateArgs) -> Option<PathBuf> {
 pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
     let t = thresholds(&a)?;
     let split: Split = a.split.into();
+    if a.sensitivity {
+        return sensitivity::run(&a, t, split);
+    }
+    let out = a.out.clone().unwrap_or_else(|| "reports/validate".into());
+    let candidate = a.candidate.clone().expect("clap requires --candidate");
     let data = a.data.display().to_string();
-    match gate(&a, &t, split) {
+    match gate(&a, &candidate, &t, split) {
         Ok((report, decisions)) => {
             write_report(
-                &a.out,
+                &out,
                 &report,
                 Some((decisions.0.as_slice(), decisions.1.as_slice())),
             )?;
-            print_summary(&report, &a.out);
+            print_summary(&report, &out);
             Ok(if report.verdict.pass {
                 ExitCode::SUCCESS
             } else {
@@ -126,17 +145,31 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         Err(e) => {
             let msg = format!("{e:#}");
             let report =
-                Report::could_not_run(&a.reference, &a.candidate, (&data, split), &t, msg.clone());
-            write_report(&a.out, &report, None)?;
+                Report::could_not_run(&a.reference, &candidate, (&data, split), &t, msg.clone());
+            write_report(&out, &report, None)?;
             eprintln!("error: validation could not run: {msg}");
-            eprintln!("report: {}", a.out.join("report.md").display());
+            eprintln!("report: {}", out.join("report.md").display());
             Ok(ExitCode::from(2))
         }
     }
 }
 
+/// The held-out frames and a bar over `what`.
+fn frames_and_bar(
+    a: &ValidateArgs,
+    split: Split,
+    template: &str,
+) -> anyhow::Result<(Vec<ValFrame>, ProgressBar)> {
+    let ds = Dataset::open(&a.data)?;
+    let frames = frames(&ds, split, a.stride, a.max_frames)?;
+    let bar = ProgressBar::new(frames.len() as u64)
+        .with_style(ProgressStyle::with_template(template).expect("static template"));
+    Ok((frames, bar))
+}
+
 fn gate(
     a: &ValidateArgs,
+    candidate: &str,
     t: &Thresholds,
     split: Split,
 ) -> anyhow::Result<(Report, crate::validate::Pair)> {
@@ -150,15 +183,14 @@ fn gate(
     };
     let specs = Specs {
         reference: spec(a.reference.clone(), a.reference_adapter.clone(), None),
-        candidate: spec(a.candidate.clone(), None, a.mmproj.clone()),
+        candidate: spec(candidate.to_string(), None, a.mmproj.clone()),
         f32_gguf: f32_path(a).map(|p| spec(p.display().to_string(), None, None)),
     };
-    let ds = Dataset::open(&a.data)?;
-    let frames = frames(&ds, split, a.stride, a.max_frames)?;
-    let bar = ProgressBar::new(frames.len() as u64).with_style(
-        ProgressStyle::with_template("validate {bar:40} {pos}/{len} frames {elapsed} (eta {eta})")
-            .expect("static template"),
-    );
+    let (frames, bar) = frames_and_bar(
+        a,
+        split,
+        "validate {bar:40} {pos}/{len} frames {elapsed} (eta {eta})",
+    )?;
     let data = a.data.display().to_string();
     let out = validate(&specs, &frames, t, (&data, split), &bar)?;
     bar.finish_and_clear();

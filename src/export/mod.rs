@@ -12,16 +12,18 @@ use crate::action::contract::{ActionContract, CONTRACT_FILE};
 use crate::model::{hub, Idefics3Config};
 use crate::{Error, Result};
 use candle_core::quantized::gguf_file::Content;
+use candle_core::quantized::GgmlDType;
 use gguf::{StoreType, TensorHeader};
 use indicatif::ProgressBar;
 use llama_cpp_sys_2 as sys;
 use names::{Part, Transform};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-pub use quantize::TensorOverride;
+pub use quantize::{read_overrides, TensorOverride};
 
 /// Output type of a file (`--quant`, `--mmproj-quant`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, Serialize)]
@@ -162,13 +164,17 @@ fn sha256_file(path: &Path) -> Result<FileDigest> {
     })
 }
 
-/// The tensor table of a GGUF file, read back with candle's reader.
-pub fn tensor_table(path: &Path) -> Result<Vec<TensorRow>> {
+fn read_content(path: &Path) -> Result<Content> {
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let c = Content::read(&mut f).map_err(|e| Error::Weights {
+    Content::read(&mut f).map_err(|e| Error::Weights {
         path: path.display().to_string(),
         msg: e.to_string(),
-    })?;
+    })
+}
+
+/// The tensor table of a GGUF file, read back with candle's reader.
+pub fn tensor_table(path: &Path) -> Result<Vec<TensorRow>> {
+    let c = read_content(path)?;
     let mut rows: Vec<TensorRow> = c
         .tensor_infos
         .iter()
@@ -182,9 +188,18 @@ pub fn tensor_table(path: &Path) -> Result<Vec<TensorRow>> {
     Ok(rows)
 }
 
+/// Each tensor's stored type and number of dimensions, by name.
+pub fn tensor_types(path: &Path) -> Result<BTreeMap<String, (GgmlDType, usize)>> {
+    let c = read_content(path)?;
+    Ok(c.tensor_infos
+        .iter()
+        .map(|(n, i)| (n.clone(), (i.ggml_dtype, i.shape.rank())))
+        .collect())
+}
+
 /// Names llama.cpp's quantizer may change (`tensor_allows_quantization`, the parts that
 /// apply to these two architectures).
-fn quantizable(name: &str, ndims: usize) -> bool {
+pub(crate) fn quantizable(name: &str, ndims: usize) -> bool {
     ndims >= 2
         && name.ends_with("weight")
         && !name.ends_with("_norm.weight")
@@ -365,11 +380,7 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         inputs,
         text: output(&text_path, opts.quant)?,
         mmproj: output(&mm_path, mmproj_quant)?,
-        overrides: opts
-            .overrides
-            .iter()
-            .map(|o| format!("{}={}", o.pattern.as_str(), o.type_name))
-            .collect(),
+        overrides: opts.overrides.iter().map(TensorOverride::spec).collect(),
         contract: contract.map(|c| c.to_json()),
         seconds: t0.elapsed().as_secs_f64(),
     };

@@ -3,6 +3,7 @@
 //! construction.
 
 use crate::{Error, Result};
+use candle_core::quantized::GgmlDType;
 use llama_cpp_sys_2 as sys;
 use std::ffi::CString;
 use std::path::Path;
@@ -16,22 +17,70 @@ pub struct TensorOverride {
     ggml_type: sys::ggml_type,
 }
 
-/// ggml type names accepted by `--tensor-type` (llama-quantize's spelling, lower case).
-const TYPES: &[(&str, sys::ggml_type)] = &[
-    ("f32", sys::GGML_TYPE_F32),
-    ("f16", sys::GGML_TYPE_F16),
-    ("bf16", sys::GGML_TYPE_BF16),
-    ("q4_0", sys::GGML_TYPE_Q4_0),
-    ("q4_1", sys::GGML_TYPE_Q4_1),
-    ("q5_0", sys::GGML_TYPE_Q5_0),
-    ("q5_1", sys::GGML_TYPE_Q5_1),
-    ("q8_0", sys::GGML_TYPE_Q8_0),
-    ("q2_k", sys::GGML_TYPE_Q2_K),
-    ("q3_k", sys::GGML_TYPE_Q3_K),
-    ("q4_k", sys::GGML_TYPE_Q4_K),
-    ("q5_k", sys::GGML_TYPE_Q5_K),
-    ("q6_k", sys::GGML_TYPE_Q6_K),
+/// ggml type names accepted by `--tensor-type` (llama-quantize's spelling, lower case), with
+/// the type candle reads back from a GGUF.
+const TYPES: &[(&str, sys::ggml_type, GgmlDType)] = &[
+    ("f32", sys::GGML_TYPE_F32, GgmlDType::F32),
+    ("f16", sys::GGML_TYPE_F16, GgmlDType::F16),
+    ("bf16", sys::GGML_TYPE_BF16, GgmlDType::BF16),
+    ("q4_0", sys::GGML_TYPE_Q4_0, GgmlDType::Q4_0),
+    ("q4_1", sys::GGML_TYPE_Q4_1, GgmlDType::Q4_1),
+    ("q5_0", sys::GGML_TYPE_Q5_0, GgmlDType::Q5_0),
+    ("q5_1", sys::GGML_TYPE_Q5_1, GgmlDType::Q5_1),
+    ("q8_0", sys::GGML_TYPE_Q8_0, GgmlDType::Q8_0),
+    ("q2_k", sys::GGML_TYPE_Q2_K, GgmlDType::Q2K),
+    ("q3_k", sys::GGML_TYPE_Q3_K, GgmlDType::Q3K),
+    ("q4_k", sys::GGML_TYPE_Q4_K, GgmlDType::Q4K),
+    ("q5_k", sys::GGML_TYPE_Q5_K, GgmlDType::Q5K),
+    ("q6_k", sys::GGML_TYPE_Q6_K, GgmlDType::Q6K),
 ];
+
+/// The `--tensor-type` name of a type read back from a GGUF, if it is one of [`TYPES`].
+pub fn type_name(t: GgmlDType) -> Option<&'static str> {
+    TYPES.iter().find(|e| e.2 == t).map(|e| e.0)
+}
+
+/// Storage bits per weight of a type (blocks include their scales).
+pub fn bits_per_weight(t: GgmlDType) -> f64 {
+    8.0 * t.type_size() as f64 / t.block_size() as f64
+}
+
+impl TensorOverride {
+    /// The override for exactly the tensor `name` (an anchored, escaped pattern).
+    pub fn exact(name: &str, type_name: &str) -> Result<Self> {
+        format!("^{}$={type_name}", regex::escape(name)).parse()
+    }
+
+    /// `PATTERN=TYPE`, as `--tensor-type` and `--tensor-type-file` read it.
+    pub fn spec(&self) -> String {
+        format!("{}={}", self.pattern.as_str(), self.type_name)
+    }
+
+    pub fn dtype(&self) -> GgmlDType {
+        TYPES
+            .iter()
+            .find(|e| e.1 == self.ggml_type)
+            .map(|e| e.2)
+            .expect("parsed from TYPES")
+    }
+}
+
+/// A `--tensor-type-file`: one `PATTERN=TYPE` per line, in order (the first pattern that
+/// matches a tensor wins); blank lines and `#` comments are skipped.
+pub fn read_overrides(path: &Path) -> Result<Vec<TensorOverride>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| (i, l.trim()))
+        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+        .map(|(i, l)| {
+            l.parse().map_err(|e: Error| Error::Config {
+                path: format!("{}:{}", path.display(), i + 1),
+                msg: e.to_string(),
+            })
+        })
+        .collect()
+}
 
 impl std::str::FromStr for TensorOverride {
     type Err = Error;
@@ -42,10 +91,10 @@ impl std::str::FromStr for TensorOverride {
         let lower = ty.to_ascii_lowercase();
         let ggml_type = TYPES
             .iter()
-            .find(|(n, _)| *n == lower)
-            .map(|(_, t)| *t)
+            .find(|e| e.0 == lower)
+            .map(|e| e.1)
             .ok_or_else(|| {
-                let known: Vec<_> = TYPES.iter().map(|(n, _)| *n).collect();
+                let known: Vec<_> = TYPES.iter().map(|e| e.0).collect();
                 Error::Invalid(format!(
                     "--tensor-type {s:?}: unknown type {ty:?} (known: {})",
                     known.join(", ")
@@ -136,5 +185,35 @@ mod tests {
         assert!(e.contains("unknown type \"q9_k\""), "{e}");
         assert!("noequals".parse::<TensorOverride>().is_err());
         assert!("(=q8_0".parse::<TensorOverride>().is_err());
+    }
+
+    #[test]
+    fn exact_overrides_match_one_name_and_files_name_their_bad_line() {
+        let o = TensorOverride::exact("blk.1.attn_q.weight", "q8_0").unwrap();
+        assert_eq!(o.spec(), r"^blk\.1\.attn_q\.weight$=q8_0");
+        assert!(o.pattern.is_match("blk.1.attn_q.weight"));
+        for other in [
+            "blk.11.attn_q.weight",
+            "v.blk.1.attn_q.weight",
+            "blkx1.attn_q.weight",
+        ] {
+            assert!(!o.pattern.is_match(other), "{other}");
+        }
+        assert_eq!(o.dtype(), GgmlDType::Q8_0);
+        assert_eq!(type_name(GgmlDType::Q4K), Some("q4_k"));
+        assert_eq!(bits_per_weight(GgmlDType::Q8_0), 8.5);
+        assert_eq!(bits_per_weight(GgmlDType::Q4K), 4.5);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("overrides.txt");
+        std::fs::write(&p, "# promoted\n\n^output\\.weight$=q8_0\n.*=q4_k\n").unwrap();
+        let got: Vec<String> = read_overrides(&p)
+            .unwrap()
+            .iter()
+            .map(|o| o.spec())
+            .collect();
+        assert_eq!(got, [r"^output\.weight$=q8_0", ".*=q4_k"]);
+        std::fs::write(&p, "a=q8_0\nb=q9\n").unwrap();
+        let e = read_overrides(&p).unwrap_err().to_string();
+        assert!(e.contains("overrides.txt:2") && e.contains("q9"), "{e}");
     }
 }

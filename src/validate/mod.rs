@@ -2,10 +2,11 @@
 //! and measure how differently they drive, next to how well each drives, against thresholds.
 
 mod report;
+pub mod sensitivity;
 
 pub use report::write_report;
 
-use crate::action::{Action, ActionCodec, DIMS};
+use crate::action::{Action, ActionCodec, ActionContract, DIMS};
 use crate::data::{Dataset, Split};
 use crate::policy::{Decision, Policy};
 use crate::runtime::{open_policy, PolicySpec};
@@ -452,6 +453,24 @@ impl Report {
     }
 }
 
+/// Opens `spec` through [`open_policy`] with its action contract; given `reference`, the
+/// contract must equal that one (else nothing could be compared).
+pub fn open_checked(
+    spec: &PolicySpec,
+    reference: Option<&ActionContract>,
+) -> Result<(Box<dyn Policy + Send>, ActionContract)> {
+    let p =
+        open_policy(spec).map_err(|e| Error::Invalid(format!("loading {}: {e}", spec.model)))?;
+    let c = p
+        .contract()
+        .cloned()
+        .ok_or_else(|| Error::Contract(format!("{} has no action contract", spec.model)))?;
+    if let Some(r) = reference {
+        r.ensure_same(&c, &spec.model)?;
+    }
+    Ok((p, c))
+}
+
 /// What one validation runs, each loaded through [`open_policy`].
 pub struct Specs {
     pub reference: PolicySpec,
@@ -472,27 +491,16 @@ pub fn validate(
     data: (&str, Split),
     bar: &ProgressBar,
 ) -> Result<(Report, Pair)> {
-    let open = |s: &PolicySpec| {
-        open_policy(s).map_err(|e| Error::Invalid(format!("loading {}: {e}", s.model)))
-    };
-    let mut policies = vec![open(&specs.reference)?, open(&specs.candidate)?];
-    if let Some(f) = &specs.f32_gguf {
-        policies.push(open(f)?);
+    let (reference, contract) = open_checked(&specs.reference, None)?;
+    let mut policies = vec![reference];
+    for s in std::iter::once(&specs.candidate).chain(&specs.f32_gguf) {
+        policies.push(open_checked(s, Some(&contract))?.0);
     }
-    let contract = policies[0].contract().cloned().ok_or_else(|| {
-        Error::Contract(format!("{} has no action contract", specs.reference.model))
-    })?;
     let names: Vec<&str> = [&specs.reference, &specs.candidate]
         .into_iter()
         .chain(&specs.f32_gguf)
         .map(|s| s.model.as_str())
         .collect();
-    for (p, name) in policies.iter().zip(&names).skip(1) {
-        let c = p
-            .contract()
-            .ok_or_else(|| Error::Contract(format!("{name} has no action contract")))?;
-        contract.ensure_same(c, name)?;
-    }
     let codec = contract.codec()?;
     let codec = codec.as_ref();
     let (rn, cn) = (names[0].to_string(), names[1].to_string());

@@ -1,0 +1,647 @@
+//! `litevla validate --sensitivity`: quantize one tensor at a time while the rest stays F32,
+//! measure how far that alone moves the actions from the FP32 reference, rank the tensors, and
+//! promote the most sensitive ones to more bits until a Q4_K_M export passes the gate at the
+//! smallest size. The result is a `--tensor-type` overrides file `litevla export` reads.
+//!
+//! Every file is made by llama.cpp's own quantizer from the F32 GGUF pair, as `litevla export`
+//! makes its files, so the recommended pair is byte for byte what the export command writes.
+//! llama.cpp honours `--tensor-type` only when the file's ftype is a quantized one (with an F32
+//! or F16 ftype the default type is not quantized and overrides are skipped), and the first
+//! matching pattern wins; so "this tensor at TYPE, the rest F32" is ftype Q4_K_M with the
+//! overrides `^tensor$=TYPE` then `.*=f32`.
+
+use super::{drift, open_checked, quality, run_policies, verdict, Quality, Thresholds, ValFrame};
+use crate::action::{ActionCodec, ActionContract, DIMS};
+use crate::data::Split;
+use crate::export::quantize::{bits_per_weight, quantize, type_name, TensorOverride};
+use crate::export::{quantizable, tensor_types};
+use crate::policy::{Decision, Policy};
+use crate::runtime::{export_name, EngineOptions, PolicySpec};
+use crate::{Error, Result};
+use candle_core::quantized::GgmlDType;
+use indicatif::ProgressBar;
+use llama_cpp_sys_2 as sys;
+use serde::{Deserialize, Serialize};
+use std::fmt::Write;
+use std::path::{Path, PathBuf};
+
+pub struct SensitivityOptions {
+    pub reference: PolicySpec,
+    /// The F32 GGUF pair of the same model: the quantizer's input.
+    pub f32_text: PathBuf,
+    pub f32_mmproj: PathBuf,
+    /// Every tensor's type in the sweep and in the base the promotions start from (a
+    /// `--tensor-type` name). None: what llama.cpp's Q4_K_M mixture gives each tensor.
+    pub group_type: Option<String>,
+    pub thresholds: Thresholds,
+    pub engine: EngineOptions,
+    /// Report folder; the recommended pair is written here too.
+    pub out: PathBuf,
+}
+
+/// Which file of the pair a tensor lives in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Part {
+    Text,
+    Mmproj,
+}
+
+/// What a candidate's actions did against the reference's, in brief.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Moved {
+    /// Fraction of frames whose action tokens differ from the reference's.
+    pub disagreement: f64,
+    /// p99 absolute difference per dimension (`Action::NAMES` order), physical units.
+    pub p99_abs: [f64; DIMS],
+    /// Mean distance in codec steps, summed over the dimensions (breaks ranking ties).
+    pub mean_bins: f64,
+    pub refusals: usize,
+}
+
+/// One tensor quantized alone.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Group {
+    /// The tensor's GGUF name without `.weight` (`blk.3.attn_v`, `v.blk.0.ffn_down`, `mm.model.fc`).
+    pub group: String,
+    pub tensor: String,
+    pub part: Part,
+    /// Its type in the sweep (the base file's type for it, after llama.cpp's shape fallbacks).
+    pub ggml_type: String,
+    /// Bytes its file shrinks by against F32.
+    pub bytes_saved: u64,
+    pub moved: Moved,
+}
+
+/// One GGUF pair judged against the reference.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Candidate {
+    pub name: String,
+    pub text_bytes: u64,
+    pub mmproj_bytes: u64,
+    /// The `--tensor-type` overrides it was made with (ftype Q4_K_M), first match wins.
+    pub overrides: Vec<String>,
+    pub moved: Moved,
+    pub pass: bool,
+    pub failures: Vec<String>,
+}
+
+impl Candidate {
+    pub fn bytes(&self) -> u64 {
+        self.text_bytes + self.mmproj_bytes
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Sensitivity {
+    pub tool_version: String,
+    pub reference: String,
+    pub f32_text: String,
+    pub f32_mmproj: String,
+    pub data: String,
+    pub split: String,
+    pub frames: usize,
+    pub thresholds: Thresholds,
+    /// `q4_k_m` (each tensor's type in llama.cpp's Q4_K_M mixture) or the `--type` asked.
+    pub group_type: String,
+    /// Most sensitive first: disagreement, then mean distance in codec steps, then the
+    /// smaller tensor (the cheaper promotion).
+    pub groups: Vec<Group>,
+    /// F32, Q8_0, Q4_K_M (both files of each made by the quantizer), and the base of the
+    /// promotions when `--type` is given.
+    pub files: Vec<Candidate>,
+    /// Every promotion the search tried, in order.
+    pub search: Vec<Candidate>,
+    /// The smallest passing candidate (the base itself when it passes); None: none passed.
+    pub recommended: Option<Candidate>,
+    /// The recommended pair as written into the report folder.
+    pub outputs: Vec<String>,
+}
+
+/// The reference's decisions (one pass, shared by every candidate) and how to judge others.
+struct Judge<'a> {
+    frames: &'a [ValFrame],
+    reference: Vec<Decision>,
+    reference_quality: Quality,
+    contract: ActionContract,
+    codec: Box<dyn ActionCodec + Send + Sync>,
+    opts: &'a SensitivityOptions,
+}
+
+impl<'a> Judge<'a> {
+    fn new(opts: &'a SensitivityOptions, frames: &'a [ValFrame]) -> Result<Self> {
+        let (mut p, contract) = open_checked(&opts.reference, None)?;
+        let codec = contract.codec()?;
+        let name = opts.reference.model.as_str();
+        let reference = run_policies(
+            &mut [(name, p.as_mut() as &mut dyn Policy)],
+            frames,
+            &ProgressBar::hidden(),
+        )?
+        .remove(0);
+        let reference_quality = quality(name, &reference, frames, codec.as_ref());
+        Ok(Judge {
+            frames,
+            reference,
+            reference_quality,
+            contract,
+            codec,
+            opts,
+        })
+    }
+
+    fn moved(&self, name: &str, text: &Path, mmproj: &Path) -> Result<(Moved, Vec<String>)> {
+        let spec = PolicySpec {
+            model: text.display().to_string(),
+            mmproj: Some(mmproj.to_path_buf()),
+            engine: self.opts.engine.clone(),
+            ..Default::default()
+        };
+        let (mut p, _) = open_checked(&spec, Some(&self.contract))?;
+        let decisions = run_policies(
+            &mut [(name, p.as_mut() as &mut dyn Policy)],
+            self.frames,
+            &ProgressBar::hidden(),
+        )?
+        .remove(0);
+        let codec = self.codec.as_ref();
+        let d = drift(("reference", &self.reference), (name, &decisions), codec);
+        let q = quality(name, &decisions, self.frames, codec);
+        let v = verdict(&d, &self.reference_quality, &q, &self.opts.thresholds);
+        let moved = Moved {
+            disagreement: 1.0 - d.token_agreement,
+            p99_abs: std::array::from_fn(|i| d.dims[i].p99_abs),
+            mean_bins: d.dims.iter().map(|x| x.mean_bins).sum(),
+            refusals: q.refusals,
+        };
+        Ok((moved, v.failures))
+    }
+
+    fn candidate(
+        &self,
+        name: &str,
+        (text, mmproj): (&Path, &Path),
+        overrides: &[TensorOverride],
+    ) -> Result<Candidate> {
+        let (moved, failures) = self.moved(name, text, mmproj)?;
+        Ok(Candidate {
+            name: name.into(),
+            text_bytes: file_len(text)?,
+            mmproj_bytes: file_len(mmproj)?,
+            overrides: overrides.iter().map(TensorOverride::spec).collect(),
+            moved,
+            pass: failures.is_empty(),
+            failures,
+        })
+    }
+}
+
+fn file_len(p: &Path) -> Result<u64> {
+    Ok(std::fs::metadata(p).map_err(|e| Error::io(p, e))?.len())
+}
+
+/// The smallest `k` in 1..=n with `pass(k)`, assuming that once `k` passes every larger `k`
+/// does (more tensors at more bits): doubling, then bisection, O(log n) evaluations.
+fn smallest_passing(
+    n: usize,
+    mut pass: impl FnMut(usize) -> Result<bool>,
+) -> Result<Option<usize>> {
+    let (mut fail, mut k) = (0, 1);
+    let mut ok = loop {
+        if k > n {
+            return Ok(None);
+        }
+        if pass(k)? {
+            break k;
+        }
+        fail = k;
+        k = if k == n { n + 1 } else { (2 * k).min(n) };
+    };
+    while ok - fail > 1 {
+        let mid = fail + (ok - fail) / 2;
+        if pass(mid)? {
+            ok = mid;
+        } else {
+            fail = mid;
+        }
+    }
+    Ok(Some(ok))
+}
+
+fn parse_type(name: &str) -> Result<GgmlDType> {
+    Ok(format!(".*={name}").parse::<TensorOverride>()?.dtype())
+}
+
+/// Runs the sweep and the promotion search; writes the recommended pair into `opts.out`.
+pub fn sensitivity(
+    opts: &SensitivityOptions,
+    frames: &[ValFrame],
+    data: (&str, Split),
+    bar: &ProgressBar,
+) -> Result<Sensitivity> {
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let work = opts.out.join("work");
+    std::fs::create_dir_all(&work).map_err(|e| Error::io(&work, e))?;
+    // The sweep quantizes one file per tensor and each run warns once per overridden tensor
+    // (overrides it asked for): llama.cpp's log is cut to errors meanwhile.
+    let r =
+        crate::runtime::llama::with_llama_log_errors_only(|| sweep(opts, frames, data, &work, bar));
+    let _ = std::fs::remove_dir_all(&work);
+    r
+}
+
+fn sweep(
+    opts: &SensitivityOptions,
+    frames: &[ValFrame],
+    data: (&str, Split),
+    work: &Path,
+    bar: &ProgressBar,
+) -> Result<Sensitivity> {
+    let threads = opts.engine.threads() as i32;
+    let f32_pair = (opts.f32_text.as_path(), opts.f32_mmproj.as_path());
+    let src = |p: Part| match p {
+        Part::Text => f32_pair.0,
+        Part::Mmproj => f32_pair.1,
+    };
+    // Quantizes both files of the pair into `dir/stem*.gguf`.
+    let make = |stem: &str, ftype: sys::llama_ftype, ov: &[TensorOverride]| -> Result<_> {
+        let text = work.join(format!("{stem}.gguf"));
+        let mmproj = work.join(format!("mmproj-{stem}.gguf"));
+        quantize(f32_pair.0, &text, ftype, ov, threads)?;
+        quantize(f32_pair.1, &mmproj, ftype, ov, threads)?;
+        Ok((text, mmproj))
+    };
+    let q4km = sys::LLAMA_FTYPE_MOSTLY_Q4_K_M;
+    let base_overrides: Vec<TensorOverride> = match &opts.group_type {
+        Some(t) => vec![format!(".*={t}").parse()?],
+        None => Vec::new(),
+    };
+
+    bar.set_message("reference");
+    let judge = Judge::new(opts, frames)?;
+    let mut files = Vec::new();
+    bar.set_message("f32 / q8_0 / q4_k_m");
+    files.push(judge.candidate("f32", f32_pair, &[])?);
+    for (name, ftype) in [("q8_0", sys::LLAMA_FTYPE_MOSTLY_Q8_0), ("q4_k_m", q4km)] {
+        let (t, m) = make(name, ftype, &[])?;
+        files.push(judge.candidate(name, (&t, &m), &[])?);
+    }
+    let base_stem = match &opts.group_type {
+        Some(t) => {
+            let (t_, m) = make("base", q4km, &base_overrides)?;
+            files.push(judge.candidate(&format!("all {t}"), (&t_, &m), &base_overrides)?);
+            "base"
+        }
+        None => "q4_k_m",
+    };
+    let base = files.last().expect("base").clone();
+
+    // The groups: every tensor the quantizer may change, at its type in the base file.
+    let mut groups = Vec::new();
+    for part in [Part::Text, Part::Mmproj] {
+        let base_file = match part {
+            Part::Text => work.join(format!("{base_stem}.gguf")),
+            Part::Mmproj => work.join(format!("mmproj-{base_stem}.gguf")),
+        };
+        let base_types = tensor_types(&base_file)?;
+        for (name, (_, ndims)) in tensor_types(src(part))? {
+            let (ty, _) = base_types.get(&name).ok_or_else(|| Error::Tensor {
+                path: base_file.display().to_string(),
+                name: name.clone(),
+                msg: "missing from the quantized file".into(),
+            })?;
+            if quantizable(&name, ndims) && *ty != GgmlDType::F32 {
+                groups.push((part, name, *ty));
+            }
+        }
+    }
+    let base_types = groups.clone();
+    bar.set_length(groups.len() as u64);
+    bar.set_position(0);
+    let mut rows = Vec::new();
+    for (part, tensor, ty) in groups {
+        let group = tensor
+            .strip_suffix(".weight")
+            .unwrap_or(&tensor)
+            .to_string();
+        bar.set_message(group.clone());
+        let ty_name = type_name(ty).ok_or_else(|| Error::Tensor {
+            path: src(part).display().to_string(),
+            name: tensor.clone(),
+            msg: format!("type {ty:?} in the base file has no --tensor-type name"),
+        })?;
+        let ov = vec![
+            TensorOverride::exact(&tensor, ty_name)?,
+            ".*=f32".parse::<TensorOverride>()?,
+        ];
+        let one = work.join(format!(
+            "group-{}",
+            src(part).file_name().unwrap_or_default().to_string_lossy()
+        ));
+        quantize(src(part), &one, q4km, &ov, threads)?;
+        let pair = match part {
+            Part::Text => (one.as_path(), f32_pair.1),
+            Part::Mmproj => (f32_pair.0, one.as_path()),
+        };
+        let (moved, _) = judge.moved(&group, pair.0, pair.1)?;
+        let bytes_saved = file_len(src(part))?.saturating_sub(file_len(&one)?);
+        let _ = std::fs::remove_file(&one);
+        rows.push(Group {
+            group,
+            tensor,
+            part,
+            ggml_type: ty_name.into(),
+            bytes_saved,
+            moved,
+        });
+        bar.inc(1);
+    }
+    rows.sort_by(|a, b| {
+        b.moved
+            .disagreement
+            .total_cmp(&a.moved.disagreement)
+            .then(b.moved.mean_bins.total_cmp(&a.moved.mean_bins))
+            // Equally sensitive: the cheaper promotion first.
+            .then(a.bytes_saved.cmp(&b.bytes_saved))
+            .then(a.group.cmp(&b.group))
+    });
+
+    // Promotions: the most sensitive tensors to q8_0 (those below it), then, if all of them at
+    // q8_0 still fail, to f16 on top of that. The Q4_K_M mixture picks attn_v and ffn_down
+    // types by counting the tensors of that kind it decides itself, so an override on one
+    // shifts the others; pinning those at their base type keeps the rest of the file as it was.
+    let pins: Vec<&(Part, String, GgmlDType)> = base_types
+        .iter()
+        .filter(|(_, n, _)| {
+            base_overrides.is_empty() && (n.contains("attn_v.") || n.contains("ffn_down."))
+        })
+        .collect();
+    let mut search = Vec::new();
+    let mut recommended = base.pass.then(|| base.clone());
+    let mut fixed: Vec<&Group> = Vec::new();
+    for target in ["q8_0", "f16"] {
+        if recommended.is_some() {
+            break;
+        }
+        let bits = bits_per_weight(parse_type(target)?);
+        let ladder: Vec<&Group> = rows
+            .iter()
+            .filter(|g| parse_type(&g.ggml_type).map(bits_per_weight).unwrap_or(0.0) < bits)
+            .collect();
+        // The top `k` at `target`, the tensors an earlier ladder promoted at its type, the
+        // pins, the base.
+        let config = |k: usize| -> Result<Vec<TensorOverride>> {
+            let promoted = &ladder[..k];
+            let mut ov = Vec::new();
+            for g in promoted {
+                ov.push(TensorOverride::exact(&g.tensor, target)?);
+            }
+            for g in fixed
+                .iter()
+                .filter(|g| !promoted.iter().any(|p| p.tensor == g.tensor))
+            {
+                ov.push(TensorOverride::exact(&g.tensor, "q8_0")?);
+            }
+            let moved = |n: &str| promoted.iter().chain(&fixed).any(|g| g.tensor == n);
+            for (_, n, ty) in pins.iter().filter(|(_, n, _)| !moved(n)) {
+                ov.push(TensorOverride::exact(
+                    n,
+                    type_name(*ty).expect("a base type"),
+                )?);
+            }
+            ov.extend(base_overrides.iter().cloned());
+            Ok(ov)
+        };
+        let found = smallest_passing(ladder.len(), |k| {
+            let name = format!("top {k} -> {target}");
+            bar.set_message(name.clone());
+            let ov = config(k)?;
+            let (t, m) = make("promoted", q4km, &ov)?;
+            // Everything not promoted must keep its base type.
+            let promoted: Vec<&str> = ladder[..k]
+                .iter()
+                .chain(&fixed)
+                .map(|g| g.tensor.as_str())
+                .collect();
+            for (part, file) in [(Part::Text, &t), (Part::Mmproj, &m)] {
+                let got = tensor_types(file)?;
+                for (_, n, ty) in base_types
+                    .iter()
+                    .filter(|(p, n, _)| *p == part && !promoted.contains(&n.as_str()))
+                {
+                    if got.get(n).map(|g| g.0) != Some(*ty) {
+                        return Err(Error::Tensor {
+                            path: file.display().to_string(),
+                            name: n.clone(),
+                            msg: format!(
+                                "{:?} after promoting {promoted:?}, {ty:?} in the base (llama.cpp's mixture shifted)",
+                                got.get(n).map(|g| g.0)
+                            ),
+                        });
+                    }
+                }
+            }
+            let c = judge.candidate(&name, (&t, &m), &ov)?;
+            let pass = c.pass;
+            search.push(c);
+            Ok(pass)
+        })?;
+        if let Some(k) = found {
+            let name = format!("top {k} -> {target}");
+            recommended = search.iter().find(|c| c.name == name).cloned();
+        } else {
+            fixed = ladder;
+        }
+    }
+
+    let mut outputs = Vec::new();
+    if let Some(r) = &recommended {
+        let ov = r
+            .overrides
+            .iter()
+            .map(|s| s.parse())
+            .collect::<Result<Vec<TensorOverride>>>()?;
+        let name = export_name(f32_pair.0);
+        for (from, to) in [
+            (f32_pair.0, format!("{name}-q4_k_m.gguf")),
+            (f32_pair.1, format!("mmproj-{name}-q4_k_m.gguf")),
+        ] {
+            let to = opts.out.join(to);
+            quantize(from, &to, q4km, &ov, threads)?;
+            outputs.push(to.display().to_string());
+        }
+    }
+    Ok(Sensitivity {
+        tool_version: env!("CARGO_PKG_VERSION").into(),
+        reference: opts.reference.model.clone(),
+        f32_text: f32_pair.0.display().to_string(),
+        f32_mmproj: f32_pair.1.display().to_string(),
+        data: data.0.into(),
+        split: format!("{:?}", data.1).to_lowercase(),
+        frames: frames.len(),
+        thresholds: opts.thresholds.clone(),
+        group_type: opts.group_type.clone().unwrap_or_else(|| "q4_k_m".into()),
+        groups: rows,
+        files,
+        search,
+        recommended,
+        outputs,
+    })
+}
+
+/// The command that reproduces the recommended pair from the checkpoint.
+pub fn reproduce_command(s: &Sensitivity, out: &Path) -> String {
+    let name = export_name(Path::new(&s.f32_text));
+    format!(
+        "litevla export --model <the checkpoint the F32 pair came from> --name {name} --quant q4_k_m --mmproj-quant q4_k_m --tensor-type-file {}",
+        out.join("overrides.txt").display()
+    )
+}
+
+/// Writes `sensitivity.json`, `sensitivity.md` and (when a candidate passed) `overrides.txt`
+/// into `dir`, each atomically.
+pub fn write_sensitivity(dir: &Path, s: &Sensitivity) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let json = serde_json::to_string_pretty(s).expect("report serializes");
+    crate::fsutil::write_atomic(&dir.join("sensitivity.json"), json.as_bytes())?;
+    crate::fsutil::write_atomic(&dir.join("sensitivity.md"), markdown(s, dir).as_bytes())?;
+    if let Some(r) = &s.recommended {
+        let mut text = format!(
+            "# litevla validate --sensitivity: {} at the gate's thresholds ({} frames)\n# reproduce: {}\n",
+            r.name,
+            s.frames,
+            reproduce_command(s, dir)
+        );
+        for o in &r.overrides {
+            text.push_str(o);
+            text.push('\n');
+        }
+        crate::fsutil::write_atomic(&dir.join("overrides.txt"), text.as_bytes())?;
+    }
+    Ok(())
+}
+
+fn mib(b: u64) -> f64 {
+    b as f64 / (1u64 << 20) as f64
+}
+
+fn candidate_row(out: &mut String, c: &Candidate) {
+    let _ = writeln!(
+        out,
+        "| {} | {:.2} | {:.2} | {:.2} | {:.1} % | {:.4} | {:.4} | {} | {} |",
+        c.name,
+        mib(c.text_bytes),
+        mib(c.mmproj_bytes),
+        mib(c.bytes()),
+        100.0 * c.moved.disagreement,
+        c.moved.p99_abs[0],
+        c.moved.p99_abs[1],
+        c.overrides.len(),
+        if c.pass {
+            "PASS".into()
+        } else {
+            format!("FAIL: {}", c.failures.join("; "))
+        }
+    );
+}
+
+const CANDIDATE_HEADER: &str = "| file | text MiB | mmproj MiB | total MiB | disagreement | p99 linear_x (m/s) | p99 angular_z (rad/s) | overrides | gate |\n|---|---|---|---|---|---|---|---|---|\n";
+
+fn markdown(s: &Sensitivity, dir: &Path) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "# Quantization sensitivity of {}\n", s.f32_text);
+    let _ = writeln!(
+        out,
+        "Reference {}; data {} ({} split, {} frames). Thresholds: disagreement <= {:.1} %, p99 error {:?}, extra refusals <= {:.1} %.\n",
+        s.reference,
+        s.data,
+        s.split,
+        s.frames,
+        100.0 * s.thresholds.max_disagreement,
+        s.thresholds.max_abs_error,
+        100.0 * s.thresholds.max_extra_refusals
+    );
+    match &s.recommended {
+        Some(r) => {
+            let _ = writeln!(
+                out,
+                "**Recommended: {}** ({:.2} MiB, {} overrides in `overrides.txt`){}\n\nReproduce: `{}`\n",
+                r.name,
+                mib(r.bytes()),
+                r.overrides.len(),
+                if r.overrides.is_empty() && s.search.is_empty() {
+                    "; the base already passes, nothing to promote"
+                } else {
+                    ""
+                },
+                reproduce_command(s, dir)
+            );
+        }
+        None => out.push_str(
+            "**No candidate passed the thresholds**, not even every tensor promoted to f16.\n\n",
+        ),
+    }
+    out.push_str("## Files\n\nEach made by llama.cpp's quantizer from the F32 pair (both files at the same ftype).\n\n");
+    out.push_str(CANDIDATE_HEADER);
+    // The recommendation, unless it is one of these files.
+    let promoted = s.recommended.iter().filter(|_| !s.search.is_empty());
+    for c in s.files.iter().chain(promoted) {
+        candidate_row(&mut out, c);
+    }
+    if !s.search.is_empty() {
+        out.push_str("\n## Promotion search\n\nThe most sensitive tensors first; doubling, then bisection.\n\n");
+        out.push_str(CANDIDATE_HEADER);
+        for c in &s.search {
+            candidate_row(&mut out, c);
+        }
+    }
+    let _ = writeln!(
+        out,
+        "\n## Tensors, most sensitive first\n\nEach quantized alone to its type in the {} base, everything else F32.\n\n| rank | group | file | type | bytes saved | disagreement | p99 linear_x (m/s) | p99 angular_z (rad/s) | mean steps |\n|---|---|---|---|---|---|---|---|---|",
+        s.group_type
+    );
+    for (i, g) in s.groups.iter().enumerate() {
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {} | {} | {:.1} % | {:.4} | {:.4} | {:.3} |",
+            i + 1,
+            g.group,
+            match g.part {
+                Part::Text => "text",
+                Part::Mmproj => "mmproj",
+            },
+            g.ggml_type,
+            g.bytes_saved,
+            100.0 * g.moved.disagreement,
+            g.moved.p99_abs[0],
+            g.moved.p99_abs[1],
+            g.moved.mean_bins
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn search_finds_the_smallest_passing_prefix_in_few_steps() {
+        for n in [1usize, 2, 7, 64, 290] {
+            for want in 1..=n {
+                let mut calls = 0;
+                let got = smallest_passing(n, |k| {
+                    calls += 1;
+                    Ok(k >= want)
+                })
+                .unwrap();
+                assert_eq!(got, Some(want), "n {n}");
+                let log = (n as f64).log2().ceil() as usize;
+                assert!(calls <= 2 * log + 2, "n {n} want {want}: {calls} calls");
+            }
+            assert_eq!(smallest_passing(n, |_| Ok(false)).unwrap(), None);
+        }
+        assert_eq!(smallest_passing(0, |_| Ok(true)).unwrap(), None);
+        assert!(smallest_passing(3, |_| Err(Error::Invalid("x".into()))).is_err());
+    }
+}
