@@ -581,6 +581,17 @@ fn markdown(s: &Sensitivity, dir: &Path) -> String {
             "**No candidate passed the thresholds**, not even every tensor promoted to f16.\n\n",
         ),
     }
+    // With a harsh `--type` base the promotions can end above a stock file that passes.
+    if let Some(r) = &s.recommended {
+        for f in s.files.iter().filter(|f| f.pass && f.bytes() < r.bytes()) {
+            let _ = writeln!(
+                out,
+                "Note: plain {} also passes and is smaller ({:.2} MiB).\n",
+                f.name,
+                mib(f.bytes())
+            );
+        }
+    }
     out.push_str("## Files\n\nEach made by llama.cpp's quantizer from the F32 pair (both files at the same ftype).\n\n");
     out.push_str(CANDIDATE_HEADER);
     // The recommendation, unless it is one of these files.

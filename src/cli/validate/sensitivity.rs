@@ -38,7 +38,9 @@ pub fn run(a: &ValidateArgs, t: Thresholds, split: Split) -> anyhow::Result<Exit
 fn sweep(a: &ValidateArgs, t: Thresholds, split: Split, out: &Path) -> anyhow::Result<Sensitivity> {
     if let Some(ty) = &a.group_type {
         // Named now rather than after the reference pass.
-        format!(".*={ty}").parse::<TensorOverride>()?;
+        format!(".*={ty}")
+            .parse::<TensorOverride>()
+            .map_err(|e| anyhow::anyhow!("--type {ty}: {e}"))?;
     }
     let f32_text = a
         .f32
