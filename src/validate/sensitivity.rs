@@ -228,6 +228,19 @@ fn smallest_passing(
     Ok(Some(ok))
 }
 
+/// Most sensitive first: disagreement, then mean distance in codec steps; equally sensitive,
+/// the cheaper promotion (the smaller tensor) first.
+fn rank(groups: &mut [Group]) {
+    groups.sort_by(|a, b| {
+        b.moved
+            .disagreement
+            .total_cmp(&a.moved.disagreement)
+            .then(b.moved.mean_bins.total_cmp(&a.moved.mean_bins))
+            .then(a.bytes_saved.cmp(&b.bytes_saved))
+            .then(a.group.cmp(&b.group))
+    });
+}
+
 fn parse_type(name: &str) -> Result<GgmlDType> {
     Ok(format!(".*={name}").parse::<TensorOverride>()?.dtype())
 }
@@ -277,6 +290,7 @@ fn sweep(
         None => Vec::new(),
     };
 
+    bar.set_length(0);
     bar.set_message("reference");
     let judge = Judge::new(opts, frames)?;
     let mut files = Vec::new();
@@ -356,15 +370,7 @@ fn sweep(
         });
         bar.inc(1);
     }
-    rows.sort_by(|a, b| {
-        b.moved
-            .disagreement
-            .total_cmp(&a.moved.disagreement)
-            .then(b.moved.mean_bins.total_cmp(&a.moved.mean_bins))
-            // Equally sensitive: the cheaper promotion first.
-            .then(a.bytes_saved.cmp(&b.bytes_saved))
-            .then(a.group.cmp(&b.group))
-    });
+    rank(&mut rows);
 
     // Promotions: the most sensitive tensors to q8_0 (those below it), then, if all of them at
     // q8_0 still fail, to f16 on top of that. The Q4_K_M mixture picks attn_v and ffn_down
@@ -635,6 +641,37 @@ fn markdown(s: &Sensitivity, dir: &Path) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn group(name: &str, disagreement: f64, mean_bins: f64, bytes_saved: u64) -> Group {
+        Group {
+            group: name.into(),
+            tensor: format!("{name}.weight"),
+            part: Part::Text,
+            ggml_type: "q4_k".into(),
+            bytes_saved,
+            moved: Moved {
+                disagreement,
+                p99_abs: [0.0; DIMS],
+                mean_bins,
+                refusals: 0,
+            },
+        }
+    }
+
+    #[test]
+    fn ranking_puts_disagreement_then_distance_then_the_cheaper_tensor_first() {
+        let mut g = vec![
+            group("a", 0.0, 0.0, 10),
+            group("b", 0.1, 0.5, 10),
+            group("c", 0.1, 2.0, 10),
+            group("d", 0.5, 0.0, 10),
+            group("e", 0.1, 0.5, 5),
+            group("f", 0.0, 0.0, 10),
+        ];
+        rank(&mut g);
+        let order: Vec<&str> = g.iter().map(|g| g.group.as_str()).collect();
+        assert_eq!(order, ["d", "c", "e", "b", "a", "f"]);
+    }
 
     #[test]
     fn search_finds_the_smallest_passing_prefix_in_few_steps() {
