@@ -154,7 +154,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
-/// The held-out frames and a bar over `what`.
+/// The held-out frames, and a progress bar drawn with `template`.
 fn frames_and_bar(
     a: &ValidateArgs,
     split: Split,
