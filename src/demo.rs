@@ -404,6 +404,7 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     let ds = crate::data::Dataset::open(&data)?;
     let frames = validate::frames(&ds, crate::data::Split::Val, 1, 0)?;
     let mut reports_by_quant = BTreeMap::new();
+    let mut answers = validate::Answers::new();
     for q in QUANTS {
         let (text, mmproj) = files[&q].clone();
         let dir = reports.join(format!("validate-{}", q.suffix()));
@@ -435,6 +436,7 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                     &thresholds,
                     (&data.display().to_string(), crate::data::Split::Val),
                     &vbar,
+                    &mut answers,
                 )?;
                 vbar.finish_and_clear();
                 validate::write_report(&dir, &report, Some((&rd, &cd)))

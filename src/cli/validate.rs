@@ -192,7 +192,14 @@ fn gate(
         "validate {bar:40} {pos}/{len} frames {elapsed} (eta {eta})",
     )?;
     let data = a.data.display().to_string();
-    let out = validate(&specs, &frames, t, (&data, split), &bar)?;
+    let out = validate(
+        &specs,
+        &frames,
+        t,
+        (&data, split),
+        &bar,
+        &mut Default::default(),
+    )?;
     bar.finish_and_clear();
     Ok(out)
 }

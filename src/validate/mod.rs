@@ -482,14 +482,22 @@ pub struct Specs {
 /// The reference's and the candidate's decisions, frame by frame.
 pub type Pair = (Vec<Decision>, Vec<Decision>);
 
+/// Answers already computed on one frame list, by policy (the whole spec, so another mmproj,
+/// adapter or engine setting is another policy): validations of several candidates against one
+/// reference (the demo's three exports) run the reference and the F32 GGUF once. Only valid
+/// for the frames it was filled on.
+pub type Answers = std::collections::HashMap<String, Vec<Decision>>;
+
 /// Loads the policies (every one must use the reference's action contract, else nothing is
-/// compared), runs them on `frames` and judges the candidate; also returns the decisions.
+/// compared), runs on `frames` those `answers` does not already hold (and adds them), and
+/// judges the candidate; also returns the decisions.
 pub fn validate(
     specs: &Specs,
     frames: &[ValFrame],
     thresholds: &Thresholds,
     data: (&str, Split),
     bar: &ProgressBar,
+    answers: &mut Answers,
 ) -> Result<(Report, Pair)> {
     let (reference, contract) = open_checked(&specs.reference, None)?;
     let mut policies = vec![reference];
@@ -505,13 +513,23 @@ pub fn validate(
     let codec = codec.as_ref();
     let (rn, cn) = (names[0].to_string(), names[1].to_string());
     let fname = names.get(2).map(|s| s.to_string());
-    let mut list: Vec<(&str, &mut dyn Policy)> = names
+    let keys: Vec<String> = [&specs.reference, &specs.candidate]
+        .into_iter()
+        .chain(&specs.f32_gguf)
+        .map(|s| format!("{s:?}"))
+        .collect();
+    let known = |k: &String| answers.get(k).is_some_and(|d| d.len() == frames.len());
+    let (mut list, run): (Vec<(&str, &mut dyn Policy)>, Vec<&String>) = names
         .iter()
         .copied()
         .zip(policies.iter_mut().map(|p| p.as_mut() as &mut dyn Policy))
-        .collect();
-    let mut decisions = run_policies(&mut list, frames, bar)?;
+        .zip(&keys)
+        .filter(|(_, k)| !known(k))
+        .unzip();
+    let fresh = run_policies(&mut list, frames, bar)?;
     drop(list);
+    answers.extend(run.into_iter().cloned().zip(fresh));
+    let mut decisions: Vec<Vec<Decision>> = keys.iter().map(|k| answers[k].clone()).collect();
     let (r, c) = (&decisions[0], &decisions[1]);
     let d = drift((&rn, r), (&cn, c), codec);
     let mut quality_rows = vec![
