@@ -27,8 +27,9 @@ pub struct BenchTrainArgs {
     /// Python with torch, transformers and peft: runs the same step in PyTorch too.
     #[arg(long)]
     pub python: Option<PathBuf>,
-    /// The PyTorch side.
-    #[arg(long, default_value = "scripts/bench_train_torch.py")]
+    /// The PyTorch side (default: the source tree's copy, so the command runs from any folder,
+    /// as `litevla bench --peers` does).
+    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/bench_train_torch.py"))]
     pub script: PathBuf,
     /// Write the full report (per-step times) as JSON here.
     #[arg(long)]
