@@ -863,6 +863,26 @@ mod tests {
         bus.send_image("camera/image_raw", &image("mono8", &[255]));
         node.infer_once(&mut policy, Duration::ZERO);
         assert_eq!(*seen.lock().unwrap(), ["go", "go", "turn left"]);
+
+        // A CompressedImage (PNG) reaches the policy too; undecodable bytes are rejected.
+        let n = Arc::clone(&node);
+        t.subscribe_compressed_image("camera/compressed", Box::new(move |m| n.on_compressed(&m)))
+            .unwrap();
+        let mut png = Vec::new();
+        image::RgbImage::from_pixel(2, 2, image::Rgb([51, 0, 255]))
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let compressed = |data: Vec<u8>| msg::CompressedImage {
+            format: "png".into(),
+            data: serde_bytes::ByteBuf::from(data),
+            ..msg::CompressedImage::default()
+        };
+        bus.send_compressed("camera/compressed", &compressed(png));
+        assert!(node.infer_once(&mut policy, Duration::ZERO));
+        assert_eq!(seen.lock().unwrap().len(), 4);
+        bus.send_compressed("camera/compressed", &compressed(vec![1, 2, 3]));
+        assert!(!node.infer_once(&mut policy, Duration::ZERO));
+        assert_eq!(node.rejected.lock().unwrap().0, 2);
     }
 
     #[test]

@@ -31,9 +31,9 @@ pub trait CmdPublisher: Send {
 
 #[derive(Default)]
 struct Bus {
-    images: HashMap<String, Vec<Callback<Image>>>,
-    compressed: HashMap<String, Vec<Callback<CompressedImage>>>,
-    strings: HashMap<String, Vec<Callback<String>>>,
+    images: Topics<Image>,
+    compressed: Topics<CompressedImage>,
+    strings: Topics<String>,
     published: HashMap<String, Vec<CmdMsg>>,
 }
 
@@ -42,42 +42,36 @@ struct Bus {
 #[derive(Clone, Default)]
 pub struct FakeBus(Arc<Mutex<Bus>>);
 
+type Topics<T> = HashMap<String, Vec<Callback<T>>>;
+
 impl FakeBus {
-    pub fn send_image(&self, topic: &str, m: &Image) {
-        // Callbacks run outside the lock, as a middleware thread would run them.
-        let mut cbs = self
-            .0
-            .lock()
-            .unwrap()
-            .images
+    /// Runs the callbacks of `topic` in the table `pick` selects, outside the lock, as a
+    /// middleware thread would run them.
+    fn deliver<T: Clone>(&self, pick: fn(&mut Bus) -> &mut Topics<T>, topic: &str, m: &T) {
+        let mut cbs = pick(&mut self.0.lock().unwrap())
             .remove(topic)
             .unwrap_or_default();
         cbs.iter_mut().for_each(|cb| cb(m.clone()));
-        self.0.lock().unwrap().images.insert(topic.into(), cbs);
+        pick(&mut self.0.lock().unwrap()).insert(topic.into(), cbs);
+    }
+
+    fn subscribe<T>(&self, pick: fn(&mut Bus) -> &mut Topics<T>, topic: &str, cb: Callback<T>) {
+        pick(&mut self.0.lock().unwrap())
+            .entry(topic.into())
+            .or_default()
+            .push(cb);
+    }
+
+    pub fn send_image(&self, topic: &str, m: &Image) {
+        self.deliver(|b| &mut b.images, topic, m);
     }
 
     pub fn send_compressed(&self, topic: &str, m: &CompressedImage) {
-        let mut cbs = self
-            .0
-            .lock()
-            .unwrap()
-            .compressed
-            .remove(topic)
-            .unwrap_or_default();
-        cbs.iter_mut().for_each(|cb| cb(m.clone()));
-        self.0.lock().unwrap().compressed.insert(topic.into(), cbs);
+        self.deliver(|b| &mut b.compressed, topic, m);
     }
 
     pub fn send_string(&self, topic: &str, s: &str) {
-        let mut cbs = self
-            .0
-            .lock()
-            .unwrap()
-            .strings
-            .remove(topic)
-            .unwrap_or_default();
-        cbs.iter_mut().for_each(|cb| cb(s.to_string()));
-        self.0.lock().unwrap().strings.insert(topic.into(), cbs);
+        self.deliver(|b| &mut b.strings, topic, &s.to_string());
     }
 
     /// Everything published on `topic` so far.
@@ -94,13 +88,7 @@ impl FakeBus {
 
 impl Transport for FakeBus {
     fn subscribe_image(&mut self, topic: &str, cb: Callback<Image>) -> Result<()> {
-        self.0
-            .lock()
-            .unwrap()
-            .images
-            .entry(topic.into())
-            .or_default()
-            .push(cb);
+        self.subscribe(|b| &mut b.images, topic, cb);
         Ok(())
     }
 
@@ -109,19 +97,12 @@ impl Transport for FakeBus {
         topic: &str,
         cb: Callback<CompressedImage>,
     ) -> Result<()> {
-        let mut b = self.0.lock().unwrap();
-        b.compressed.entry(topic.into()).or_default().push(cb);
+        self.subscribe(|b| &mut b.compressed, topic, cb);
         Ok(())
     }
 
     fn subscribe_string(&mut self, topic: &str, cb: Callback<String>) -> Result<()> {
-        self.0
-            .lock()
-            .unwrap()
-            .strings
-            .entry(topic.into())
-            .or_default()
-            .push(cb);
+        self.subscribe(|b| &mut b.strings, topic, cb);
         Ok(())
     }
 

@@ -176,17 +176,6 @@ fn gguf_contract(model: &Model, path: &Path) -> Result<Option<ActionContract>> {
     Ok(Some(c))
 }
 
-/// Reads the `litevla.*` action contract of a text GGUF without building a context (`None` when
-/// it has none).
-pub fn read_contract(text_gguf: &Path) -> Result<Option<ActionContract>> {
-    init_backend();
-    let opts = EngineOptions {
-        n_gpu_layers: 0,
-        ..EngineOptions::default()
-    };
-    gguf_contract(&Model::load(text_gguf, &opts)?, text_gguf)
-}
-
 /// One chunk of mtmd's layout of a prompt.
 #[derive(Debug, Clone, PartialEq)]
 pub enum LayoutChunk {

@@ -274,6 +274,9 @@ pub fn run_policies(
     bar: &ProgressBar,
 ) -> Result<Vec<Vec<Decision>>> {
     let mut out: Vec<Vec<Decision>> = policies.iter().map(|_| Vec::new()).collect();
+    if policies.is_empty() {
+        return Ok(out);
+    }
     bar.set_length(frames.len() as u64);
     for f in frames {
         let img = crate::model::image::load_frame(&f.image)?;
