@@ -4,27 +4,84 @@ end to end (image decode from disk, the HF processor, generate), timed per run.
 
 The frame takes the canonical litevla/mtmd layout: a 1x1 tile grid plus the overview, the same
 two tile-size images litevla's engines encode. HF's processor itself never emits a 1x1 grid (it
-skips splitting and sends only the overview), so the pixels come from the HF image processor's
-own resize/rescale/normalize steps as the model fixtures build them (tests/fixtures/
-make_model_fixtures.py, reused). Greedy, exactly --max-new-tokens tokens (the codec's answer
+skips splitting and sends only the overview), so the pixels are built here by HF's own resize
+rules (`pixel_stack`) and the prompt by its tile layout (`image_block`). Runs on transformers
+4.x (the fixtures' 4.54.1) and 5.x (what a user installs today); the JSON line names the
+versions. Greedy, exactly --max-new-tokens tokens (the codec's answer
 length). Prints one JSON line:
-{"runs_ms": [...], "vision_ms": median, "prompt_tokens": N, "new_tokens": N, "images": 2}.
+{"runs_ms": [...], "vision_ms": median, "prompt_tokens": N, "new_tokens": N, "images": 2,
+ "transformers": V, "torch": V}.
 """
 
 import argparse
 import json
-import os
+import math
 import statistics
-import sys
 import time
 
 import torch
+import transformers
 from PIL import Image
 from transformers import AutoProcessor, Idefics3ForConditionalGeneration
-from transformers.models.idefics3.processing_idefics3 import _prompt_split_image
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures"))
-from make_model_fixtures import mtmd_pixel_stack  # noqa: E402
+import numpy as np
+
+
+# SmolVLM's image tokens (its tokenizer's added tokens; the processor exposes them under
+# names that changed between transformers 4.x and 5.x, the strings did not).
+FAKE, IMAGE, GLOBAL = "<fake_token_around_image>", "<image>", "<global-img>"
+
+
+def image_block(seq_len, rows, cols):
+    """The prompt text of one frame: each tile tagged with its grid cell, then the overview.
+
+    The layout of transformers 4.x's private `_prompt_split_image` (which 5.x no longer has)
+    and of mtmd's idefics3 path; built here so the peer runs on both major versions.
+    """
+    text = ""
+    for r in range(rows):
+        for c in range(cols):
+            text += f"{FAKE}<row_{r + 1}_col_{c + 1}>" + IMAGE * seq_len
+        text += "\n"
+    return text + f"\n{FAKE}{GLOBAL}" + IMAGE * seq_len + FAKE
+
+
+def even_up(n):
+    return n + 1 if n % 2 else n
+
+
+def pixel_stack(image, tile, rescale, mean, std):
+    """Tiles of the refined frame (row-major) then the overview, normalized, (n, 3, S, S).
+
+    HF Idefics3ImageProcessor's resize rules with PIL LANCZOS, written out because its
+    resize API changed in transformers 5.x (SizeDict, CHW); on 4.54.1 the result equals the
+    fixture script's mtmd_pixel_stack bit for bit (tests/fixtures/make_model_fixtures.py).
+    """
+    w, h = image.size
+    # Stage 1: longest edge = tile, keeping the aspect ratio, the other side rounded up to even.
+    if w >= h:
+        w1, h1 = tile, even_up(int(tile / (w / h)))
+    else:
+        w1, h1 = even_up(int(tile * (w / h))), tile
+    stage1 = image.resize((max(w1, 1), max(h1, 1)), Image.LANCZOS)
+    # Stage 2: each side up to a multiple of the tile (resize_for_vision_encoder).
+    aspect = w1 / h1
+    if w1 >= h1:
+        w2 = math.ceil(w1 / tile) * tile
+        h2 = math.ceil(int(w2 / aspect) / tile) * tile
+    else:
+        h2 = math.ceil(h1 / tile) * tile
+        w2 = math.ceil(int(h2 * aspect) / tile) * tile
+    refined = stage1.resize((w2, h2), Image.LANCZOS)
+    rows, cols = h2 // tile, w2 // tile
+    tiles = [refined.crop((c * tile, r * tile, (c + 1) * tile, (r + 1) * tile))
+             for r in range(rows) for c in range(cols)]
+    tiles.append(refined.resize((tile, tile), Image.LANCZOS))
+    mean, std = np.asarray(mean, np.float32), np.asarray(std, np.float32)
+    # HF rescales in float64, then casts to float32 before normalizing.
+    out = [np.transpose(((np.asarray(t, np.float64) * rescale).astype(np.float32) - mean) / std,
+                        (2, 0, 1)) for t in tiles]
+    return torch.from_numpy(np.stack(out).astype(np.float32)), rows, cols
 
 
 def main():
@@ -39,9 +96,10 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
-    model = Idefics3ForConditionalGeneration.from_pretrained(
-        args.model, torch_dtype=torch.float32
-    ).eval()
+    # transformers 5.x renamed `torch_dtype` to `dtype`; 4.x knows only the old name.
+    major = int(transformers.__version__.split(".")[0])
+    dtype_kw = {"dtype" if major >= 5 else "torch_dtype": torch.float32}
+    model = Idefics3ForConditionalGeneration.from_pretrained(args.model, **dtype_kw).eval()
     processor = AutoProcessor.from_pretrained(args.model)
     cfg = model.config
     tile = cfg.vision_config.image_size
@@ -68,10 +126,9 @@ def main():
     for i in range(args.warmup + args.runs):
         t0 = time.perf_counter()
         image = Image.open(args.image).convert("RGB")
-        pixels, rows, cols, _ = mtmd_pixel_stack(ip, image, tile)
-        block = _prompt_split_image(seq_len, rows, cols, processor.fake_image_token,
-                                    processor.image_token, processor.global_image_tag)
-        ids = tok(chat.replace(processor.image_token, block, 1), return_tensors="pt").input_ids
+        pixels, rows, cols = pixel_stack(image, tile, ip.rescale_factor, ip.image_mean, ip.image_std)
+        block = image_block(seq_len, rows, cols)
+        ids = tok(chat.replace(IMAGE, block, 1), return_tensors="pt").input_ids
         with torch.no_grad():
             out = model.generate(input_ids=ids, pixel_values=pixels[None], max_new_tokens=n,
                                  min_new_tokens=n, do_sample=False, num_beams=1,
@@ -90,6 +147,8 @@ def main():
                 "prompt_tokens": prompt_tokens,
                 "new_tokens": new_tokens,
                 "images": images,
+                "transformers": transformers.__version__,
+                "torch": torch.__version__,
             }
         )
     )
