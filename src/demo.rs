@@ -5,10 +5,11 @@
 use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
 use crate::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
+use crate::pretrain::{pretrain, PretrainRecipe, MODEL_DIR};
 use crate::runtime::{open_policy, PolicySpec};
 use crate::sim::eval::{Sweep, SweepRow};
 use crate::sim::synth::{synthesize, SynthOptions};
-use crate::sim::{ExpertPolicy, SimConfig};
+use crate::sim::{episode_seed, ExpertPolicy, SimConfig};
 use crate::train::{fine_tune, Recipe};
 use crate::validate::{self, Report};
 use crate::{Error, Result};
@@ -30,6 +31,12 @@ pub struct DemoOptions {
     pub quick: bool,
     pub force: bool,
     pub episodes: u64,
+    /// Optimizer steps of the base's pretraining (embedded recipes/pretrain-tiny.toml); 0:
+    /// no pretraining, the fine-tune starts from the scaffold. Off by default: on 2 cores a
+    /// full-parameter step costs ~1.6 s per frame, so no budget of the demo holds a
+    /// pretraining that teaches the base to see (docs/recipes.md).
+    #[serde(default)]
+    pub pretrain_steps: u64,
     pub train_steps: u64,
     pub sim_episodes: u64,
     pub sim_latencies_ms: Vec<u64>,
@@ -44,6 +51,7 @@ impl DemoOptions {
                 quick,
                 force,
                 episodes: 16,
+                pretrain_steps: 0,
                 train_steps: 80,
                 sim_episodes: 2,
                 sim_latencies_ms: vec![0, 500],
@@ -55,6 +63,7 @@ impl DemoOptions {
                 quick,
                 force,
                 episodes: 40,
+                pretrain_steps: 0,
                 train_steps: 200,
                 sim_episodes: 10,
                 sim_latencies_ms: vec![0, 150, 500, 1000],
@@ -82,11 +91,48 @@ pub struct RunManifest {
     pub tool_version: String,
     pub machine: String,
     pub recipe: String,
+    /// The pretraining recipe of the base, as run.
+    #[serde(default)]
+    pub pretrain_recipe: String,
     pub world: String,
+    /// Master seeds and counts of every seeded set of worlds, checked disjoint.
+    #[serde(default)]
+    pub seeds: BTreeMap<String, SeedSet>,
     pub options: Option<DemoOptions>,
     pub stages: Vec<StageRecord>,
     pub table: Vec<TableRow>,
     pub verdict: Option<bool>,
+}
+
+/// Episodes (or scenes) `episode_seed(master, i)` for i in 0..count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SeedSet {
+    pub master: u64,
+    pub count: u64,
+}
+
+impl SeedSet {
+    fn seeds(self) -> impl Iterator<Item = u64> {
+        (0..self.count).map(move |i| episode_seed(self.master, i))
+    }
+}
+
+/// Refuses seed sets that share a world: pretraining scenes, demonstrations and held-out
+/// closed-loop episodes must be disjoint.
+fn check_disjoint(sets: &BTreeMap<String, SeedSet>) -> Result<()> {
+    let mut owner: std::collections::HashMap<u64, &str> = std::collections::HashMap::new();
+    for (name, set) in sets {
+        for seed in set.seeds() {
+            if let Some(other) = owner.insert(seed, name) {
+                if other != name {
+                    return Err(Error::Invalid(format!(
+                        "demo seeds: {name} and {other} share the world of seed {seed}"
+                    )));
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// One row of the final table: a policy, how good, how far from FP32, how it drives, how fast.
@@ -240,16 +286,35 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     let previous = read_json::<RunManifest>(&out.join("demo.json"))
         .map(|m| m.stages)
         .unwrap_or_default();
-    let (base, data, run, merged, exports, reports) = (
+    let (base, pre_run, data, run, merged, exports, reports) = (
         out.join("checkpoints/tiny-base"),
+        out.join("checkpoints/tiny-pretrain"),
         out.join("data/demo"),
         out.join("checkpoints/demo"),
         out.join("checkpoints/demo-merged"),
         out.join("export"),
         out.join("reports"),
     );
-    let sets = vec![
+    // The fine-tune's base: the pretrained checkpoint, or the scaffold itself.
+    let pretrained = if opts.pretrain_steps > 0 {
+        pre_run.join(MODEL_DIR)
+    } else {
+        base.clone()
+    };
+    let pre_sets = vec![
         format!("base_model={:?}", base.display().to_string()),
+        format!("output={:?}", pre_run.display().to_string()),
+        format!("train.max_steps={}", opts.pretrain_steps.max(1)),
+        format!("train.eval_every={}", opts.pretrain_steps),
+        format!("train.checkpoint_every={}", opts.pretrain_steps),
+    ];
+    let pre_recipe = PretrainRecipe::parse(
+        crate::pretrain::recipe::TINY,
+        "embedded pretrain recipe",
+        &pre_sets,
+    )?;
+    let sets = vec![
+        format!("base_model={:?}", pretrained.display().to_string()),
         format!("dataset={:?}", data.display().to_string()),
         format!("output={:?}", run.display().to_string()),
         format!("train.max_steps={}", opts.train_steps),
@@ -260,7 +325,43 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     let world: SimConfig = toml::from_str(DEMO_WORLD)
         .map_err(|e| Error::Invalid(format!("embedded demo world: {e}")))?;
     let thresholds = recipe.validate.clone().unwrap_or_default();
-    let stages = 8 + 2 * QUANTS.len() as u64;
+    let stages = 8 + (opts.pretrain_steps > 0) as u64 + 2 * QUANTS.len() as u64;
+    let mut seeds = BTreeMap::from([
+        (
+            // Every attempt synthesize may make (it skips episodes the expert fails).
+            "demonstrations".to_string(),
+            SeedSet {
+                master: 0,
+                count: opts.episodes * 2 + 16,
+            },
+        ),
+        (
+            "closed-loop episodes".to_string(),
+            SeedSet {
+                master: SIM_SEED,
+                count: opts.sim_episodes,
+            },
+        ),
+    ]);
+    if opts.pretrain_steps > 0 {
+        seeds.extend([
+            (
+                "pretrain scenes".to_string(),
+                SeedSet {
+                    master: pre_recipe.scene_seed,
+                    count: pre_recipe.train.max_steps * pre_recipe.train.batch_size as u64,
+                },
+            ),
+            (
+                "pretrain held-out scenes".to_string(),
+                SeedSet {
+                    master: pre_recipe.eval_seed,
+                    count: pre_recipe.qa.eval_scenes as u64,
+                },
+            ),
+        ]);
+    }
+    check_disjoint(&seeds)?;
     let bar = multi.add(ProgressBar::new(stages));
     bar.set_style(
         ProgressStyle::with_template("demo [{elapsed_precise}] {bar:30} {pos}/{len} stages: {msg}")
@@ -273,7 +374,13 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
             tool_version: env!("CARGO_PKG_VERSION").into(),
             machine: machine(),
             recipe: toml::to_string(&recipe).expect("recipe serializes"),
+            pretrain_recipe: if opts.pretrain_steps > 0 {
+                toml::to_string(&pre_recipe).expect("recipe serializes")
+            } else {
+                String::new()
+            },
             world: world.to_toml(),
+            seeds,
             options: Some(opts.clone()),
             ..Default::default()
         },
@@ -298,6 +405,20 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
             )
         },
     )?;
+    if opts.pretrain_steps > 0 {
+        r.stage(
+            "pretrain",
+            &r.manifest.pretrain_recipe.clone(),
+            &[&base],
+            &[pretrained.clone(), pre_run.join("summary.json")],
+            || {
+                if pre_run.exists() {
+                    std::fs::remove_dir_all(&pre_run).map_err(|e| Error::io(&pre_run, e))?;
+                }
+                pretrain(&pre_recipe, false, true).map(|_| ())
+            },
+        )?;
+    }
     let synth_params = format!(
         "{} episodes seed 0 val 0.2\n{}",
         opts.episodes,
@@ -328,7 +449,7 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     r.stage(
         "fine-tune",
         &r.manifest.recipe.clone(),
-        &[&base, &data],
+        &[&pretrained, &data],
         &[
             adapter.clone(),
             run.join("contract.json"),
@@ -346,12 +467,16 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     r.stage(
         "merge",
         "",
-        &[&base, &run.join("adapter"), &run.join("contract.json")],
+        &[
+            &pretrained,
+            &run.join("adapter"),
+            &run.join("contract.json"),
+        ],
         std::slice::from_ref(&merged),
         || {
             merge(
                 &MergeOptions {
-                    base: base.display().to_string(),
+                    base: pretrained.display().to_string(),
                     adapter: adapter.clone(),
                     out: merged.clone(),
                     contract: Some(run.join("contract.json")),
@@ -655,4 +780,23 @@ pub fn markdown(m: &RunManifest) -> String {
         }
     ));
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_sets_that_share_a_world_are_refused() {
+        let set = |master, count| SeedSet { master, count };
+        let mut sets = BTreeMap::from([
+            ("a".to_string(), set(0, 50)),
+            ("b".to_string(), set(1000, 50)),
+        ]);
+        check_disjoint(&sets).unwrap();
+        // The same master seed twice: every world is shared.
+        sets.insert("c".into(), set(1000, 3));
+        let e = check_disjoint(&sets).unwrap_err().to_string();
+        assert!(e.contains("b") && e.contains("c"), "{e}");
+    }
 }

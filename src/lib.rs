@@ -11,6 +11,7 @@ pub mod fsutil;
 pub mod model;
 pub mod plot;
 pub mod policy;
+pub mod pretrain;
 pub mod ros;
 pub mod runtime;
 pub mod sim;

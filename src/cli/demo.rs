@@ -17,10 +17,17 @@ pub struct DemoArgs {
     /// Rerun every stage, even those whose inputs did not change.
     #[arg(long)]
     pub force: bool,
+    /// Pretrain the scaffold for N full-parameter steps (recipes/pretrain-tiny.toml) before
+    /// the fine-tune; 0 (the default) fine-tunes the scaffold itself.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub pretrain_steps: u64,
 }
 
 pub fn run(a: DemoArgs) -> anyhow::Result<ExitCode> {
-    let opts = DemoOptions::new(a.out.clone(), a.quick, a.force);
+    let opts = DemoOptions {
+        pretrain_steps: a.pretrain_steps,
+        ..DemoOptions::new(a.out.clone(), a.quick, a.force)
+    };
     let m = run_demo(&opts, &MultiProgress::new())?;
     print!("{}", markdown(&m));
     println!("run manifest: {}", a.out.join("demo.json").display());

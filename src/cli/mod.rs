@@ -9,6 +9,7 @@ mod fine_tune;
 mod infer;
 mod merge;
 mod policy_args;
+mod pretrain;
 mod run;
 mod scaffold;
 mod sim;
@@ -45,6 +46,9 @@ pub enum Command {
     Scaffold(scaffold::ScaffoldArgs),
     /// Datasets: check, stats, import.
     Data(data::DataArgs),
+    /// Full-parameter pretraining of a scaffolded base on questions about synthetic scenes
+    /// (not the action task), resumable.
+    Pretrain(pretrain::PretrainArgs),
     /// LoRA fine-tuning from a recipe (action-token NLL, frozen vision, resumable).
     FineTune(fine_tune::FineTuneArgs),
     /// Fold a LoRA adapter into its base: an HF-layout checkpoint with merged FP32 weights.
@@ -85,6 +89,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Scaffold(args) => scaffold::run(args),
         Command::Demo(a) => demo::run(a),
         Command::Data(a) => data::run(a),
+        Command::Pretrain(a) => pretrain::run(a),
         Command::FineTune(a) => fine_tune::run(a),
         Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 /// The files besides the weights that make an HF checkpoint usable (config, tokenizer,
 /// processor, chat template, generation defaults); each is copied when the base has it.
-const SIDE_FILES: &[&str] = &[
+pub(crate) const SIDE_FILES: &[&str] = &[
     "config.json",
     "generation_config.json",
     "tokenizer.json",

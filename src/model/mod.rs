@@ -41,6 +41,75 @@ impl LoadedModel {
         })
     }
 
+    /// Like [`LoadedModel::load`], but every weight is a [`candle_core::Var`] (all trainable,
+    /// F32): the returned list holds them under their HF names, sorted by name. The
+    /// checkpoint must hold exactly the tensors the config asks for.
+    pub fn load_trainable(
+        source: &str,
+        device: &candle_core::Device,
+    ) -> crate::Result<(Self, Vec<(String, candle_core::Var)>)> {
+        let files = hub::resolve(source)?;
+        let config = Idefics3Config::from_file(&files.config)?;
+        let processor = processor::Processor::load(&files, &config)?;
+        let varmap = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
+        let model = SmolVlm::load(vb, &config)?;
+        let mut vars: Vec<(String, candle_core::Var)> = varmap
+            .data()
+            .lock()
+            .expect("varmap lock")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let names = files
+            .weights
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        // SAFETY: read-only maps; litevla never writes a checkpoint in place.
+        let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files.weights) }
+            .map_err(|e| crate::Error::Weights {
+                path: names.clone(),
+                msg: e.to_string(),
+            })?;
+        let stored = st.tensors().len();
+        if stored != vars.len() {
+            return Err(crate::Error::Weights {
+                path: names,
+                msg: format!(
+                    "{stored} tensors stored, the config needs {} (one per parameter)",
+                    vars.len()
+                ),
+            });
+        }
+        for (name, var) in &vars {
+            let t = st
+                .load(name, device)
+                .and_then(|t| t.to_dtype(candle_core::DType::F32))
+                .map_err(|e| crate::Error::Tensor {
+                    path: names.clone(),
+                    name: name.clone(),
+                    msg: e.to_string(),
+                })?;
+            var.set(&t).map_err(|e| crate::Error::Tensor {
+                path: names.clone(),
+                name: name.clone(),
+                msg: e.to_string(),
+            })?;
+        }
+        Ok((
+            Self {
+                files,
+                config,
+                model,
+                processor,
+            },
+            vars,
+        ))
+    }
+
     /// Token ids that end generation: `<end_of_utterance>` plus generation_config's eos.
     pub fn eos_ids(&self) -> crate::Result<Vec<u32>> {
         let mut ids = vec![self.processor.end_of_utterance()];

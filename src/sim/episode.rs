@@ -204,7 +204,7 @@ fn sample_start(rng: &mut ChaCha8Rng, world: &World, task: Task, cfg: &SimConfig
     None
 }
 
-fn segment_distance(a: [f32; 2], b: [f32; 2], p: [f32; 2]) -> f32 {
+pub(crate) fn segment_distance(a: [f32; 2], b: [f32; 2], p: [f32; 2]) -> f32 {
     let ab = [b[0] - a[0], b[1] - a[1]];
     let ap = [p[0] - a[0], p[1] - a[1]];
     let len2 = ab[0] * ab[0] + ab[1] * ab[1];

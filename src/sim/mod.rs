@@ -29,6 +29,7 @@ mod episode;
 pub mod eval;
 mod expert;
 mod plot;
+pub mod qa;
 mod render;
 mod robot;
 mod runner;

@@ -4,9 +4,10 @@
 //! AdamW) on cached frozen-vision features; the features are computed once, untimed, on both
 //! sides.
 
+use super::checkpoint::clip;
 use super::optim::AdamW;
 use super::recipe::Recipe;
-use super::trainer::{batch_loss, clip, Cached, Example};
+use super::trainer::{batch_loss, Cached, Example};
 use crate::action::{Action, ActionContract, Interval};
 use crate::model::lora::{LoraAdapter, TargetModules};
 use crate::model::{ops, LoadedModel, Mode};

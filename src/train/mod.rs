@@ -2,6 +2,7 @@
 //! action tokens and the end token only (the paper's eq. 1).
 
 pub mod bench;
+pub(crate) mod checkpoint;
 pub mod optim;
 pub mod recipe;
 pub mod trainer;

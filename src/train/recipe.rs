@@ -135,27 +135,7 @@ impl Recipe {
             path: origin.to_string(),
             msg,
         };
-        let mut doc: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
-        for set in sets {
-            let (key, value) = set
-                .split_once('=')
-                .ok_or_else(|| bad(format!("--set {set:?}: expected key=value")))?;
-            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(value.to_string()));
-            let mut parts: Vec<&str> = key.trim().split('.').collect();
-            let last = parts.pop().expect("split yields one part");
-            let mut table = &mut doc;
-            for p in parts {
-                table = table
-                    .entry(p)
-                    .or_insert_with(|| toml::Value::Table(Default::default()))
-                    .as_table_mut()
-                    .ok_or_else(|| bad(format!("--set {key}: {p} is not a table")))?;
-            }
-            table.insert(last.to_string(), value);
-        }
+        let doc = toml_with_sets(text, origin, sets)?;
         let recipe: Recipe = doc.try_into().map_err(|e| bad(e.to_string()))?;
         recipe.validate().map_err(bad)?;
         Ok(recipe)
@@ -181,16 +161,53 @@ impl Recipe {
 
     /// Learning rate at optimizer step `step` (0-based) of `total`.
     pub fn lr_at(&self, step: u64, total: u64) -> f64 {
-        let lr = self.optimizer.lr;
-        let w = self.schedule.warmup_steps;
+        self.schedule.lr_at(self.optimizer.lr, step, total)
+    }
+}
+
+impl ScheduleRecipe {
+    /// Learning rate at optimizer step `step` (0-based) of `total`, peaking at `lr`.
+    pub fn lr_at(&self, lr: f64, step: u64, total: u64) -> f64 {
+        let w = self.warmup_steps;
         if step < w {
             return lr * (step + 1) as f64 / w as f64;
         }
         let span = total.saturating_sub(w).max(1) as f64;
         let progress = ((step - w) as f64 / span).min(1.0);
-        let min = lr * self.schedule.min_lr_ratio;
+        let min = lr * self.min_lr_ratio;
         min + (lr - min) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
     }
+}
+
+/// A recipe's TOML table after `--set key=value` overrides (dotted keys; the value is read
+/// as a TOML value, or taken as a string when it is not one). Shared by every recipe kind.
+pub(crate) fn toml_with_sets(text: &str, origin: &str, sets: &[String]) -> Result<toml::Table> {
+    let bad = |msg: String| Error::Config {
+        path: origin.to_string(),
+        msg,
+    };
+    let mut doc: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+    for set in sets {
+        let (key, value) = set
+            .split_once('=')
+            .ok_or_else(|| bad(format!("--set {set:?}: expected key=value")))?;
+        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        let mut parts: Vec<&str> = key.trim().split('.').collect();
+        let last = parts.pop().expect("split yields one part");
+        let mut table = &mut doc;
+        for p in parts {
+            table = table
+                .entry(p)
+                .or_insert_with(|| toml::Value::Table(Default::default()))
+                .as_table_mut()
+                .ok_or_else(|| bad(format!("--set {key}: {p} is not a table")))?;
+        }
+        table.insert(last.to_string(), value);
+    }
+    Ok(doc)
 }
 
 #[cfg(test)]

@@ -1,6 +1,10 @@
 //! The training loop: prepare examples (frozen-vision features computed once and cached),
 //! then AdamW steps on the LoRA factors, with validation, metrics and resumable checkpoints.
 
+use super::checkpoint::{
+    clip, latest_checkpoint, loss_svg, mix, restore_state, sample_index, step_bar, MetricsLog,
+    TrainState,
+};
 use super::optim::AdamW;
 use super::recipe::Recipe;
 use crate::action::{Action, ActionCodec, ActionContract, DIMS};
@@ -11,10 +15,7 @@ use crate::model::smolvlm::{fill_slots, unique_tiles};
 use crate::model::{LoadedModel, Mode};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
-use indicatif::{ProgressBar, ProgressStyle};
-use rand::seq::SliceRandom;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
@@ -74,15 +75,6 @@ pub struct RunSummary {
     pub step_seconds: f64,
     pub frames_per_step: usize,
 }
-
-#[derive(Debug, Serialize, Deserialize)]
-struct TrainState {
-    step: u64,
-    seed: u64,
-    losses: Vec<(u64, f64)>,
-}
-
-const CHECKPOINT_PREFIX: &str = "checkpoint-";
 
 /// Runs `recipe`; with `resume`, continues from the newest checkpoint in its output folder.
 pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSummary> {
@@ -173,16 +165,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
     let mut metrics = MetricsLog::open(&metrics_path, state.step)?;
     let baseline = Baseline::new(&train);
 
-    let bar = if progress {
-        ProgressBar::new(total)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:30} step {pos}/{len} {msg} ETA {eta}")
-            .expect("valid template"),
-    );
-    bar.set_position(state.step);
+    let bar = step_bar(total, state.step, progress);
     let t_train = Instant::now();
     let start_step = state.step;
     let mut last_loss = state.losses.last().map_or(f64::NAN, |l| l.1);
@@ -264,7 +247,10 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
         None => run_eval()?,
     };
     adapter.save(&out.join("adapter"))?;
-    crate::fsutil::write_atomic(&out.join("loss.svg"), loss_svg(&state.losses).as_bytes())?;
+    crate::fsutil::write_atomic(
+        &out.join("loss.svg"),
+        loss_svg("training loss (action-token NLL)", &state.losses).as_bytes(),
+    )?;
     Ok(RunSummary {
         output: out.clone(),
         steps: state.step,
@@ -352,18 +338,31 @@ fn prepare(
 
 /// Logits (n_target, vocab) at the positions that predict the target tokens.
 fn target_logits(lm: &LoadedModel, ex: &Example, mode: Mode, level: Cached) -> Result<Tensor> {
-    let ids = Tensor::new(ex.ids.as_slice(), lm.model.text.device())?.unsqueeze(0)?;
-    let mut kv = lm.model.text.new_cache();
     let per_tile = match level {
         Cached::Connector => ex.features.clone(),
         Cached::Tower => lm.model.connector.forward(&ex.features)?,
         Cached::Pixels => lm.model.image_features(&ex.features, mode)?,
     };
     let features = fill_slots(per_tile, ex.slots)?;
-    let h = lm.model.forward(&ids, Some(&features), &mut kv, mode)?;
+    supervised_logits(&lm.model, &ex.ids, ex.n_prompt, &features, mode)
+}
+
+/// Logits (ids.len() - n_prompt, vocab) at the positions that predict the tokens after the
+/// prompt, for `ids` = prompt + target and the frame's per-slot image `features`.
+pub(crate) fn supervised_logits(
+    model: &crate::model::SmolVlm,
+    ids: &[u32],
+    n_prompt: usize,
+    features: &Tensor,
+    mode: Mode,
+) -> Result<Tensor> {
+    let n_target = ids.len() - n_prompt;
+    let t = Tensor::new(ids, model.text.device())?.unsqueeze(0)?;
+    let mut kv = model.text.new_cache();
+    let h = model.forward(&t, Some(features), &mut kv, mode)?;
     // Only the supervised rows reach lm_head (position p predicts token p + 1).
-    let sup = h.squeeze(0)?.narrow(0, ex.n_prompt - 1, ex.n_target)?;
-    Ok(lm.model.text.logits(&sup)?)
+    let sup = h.squeeze(0)?.narrow(0, n_prompt - 1, n_target)?;
+    Ok(model.text.logits(&sup)?)
 }
 
 /// Mean NLL over the batch's target tokens.
@@ -379,23 +378,6 @@ pub(crate) fn batch_loss(lm: &LoadedModel, batch: &[&Example], level: Cached) ->
         });
     }
     Ok((total.expect("non-empty batch") / batch.len() as f64)?)
-}
-
-pub(crate) fn clip(grads: &mut [Tensor], max_norm: f64) -> Result<()> {
-    if max_norm <= 0.0 {
-        return Ok(());
-    }
-    let mut sq = 0.0f64;
-    for g in grads.iter() {
-        sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-    }
-    let norm = sq.sqrt();
-    if norm > max_norm {
-        for g in grads.iter_mut() {
-            *g = (&*g * (max_norm / (norm + 1e-6)))?;
-        }
-    }
-    Ok(())
 }
 
 /// The best constant predictions from the training split.
@@ -483,54 +465,6 @@ fn evaluate(
     })
 }
 
-/// The k-th training sample: epoch k / n visits a fresh seeded permutation of the frames.
-fn sample_index(seed: u64, k: usize, n: usize) -> usize {
-    let epoch = (k / n) as u64;
-    let mut perm: Vec<usize> = (0..n).collect();
-    perm.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch) ^ 0x5eed));
-    perm[k % n]
-}
-
-fn mix(seed: u64, x: u64) -> u64 {
-    let mut h = Sha256::new();
-    h.update(seed.to_le_bytes());
-    h.update(x.to_le_bytes());
-    u64::from_le_bytes(h.finalize()[..8].try_into().expect("8 bytes"))
-}
-
-/// `metrics.jsonl`, truncated on resume to the rows up to the checkpoint's step.
-struct MetricsLog {
-    path: PathBuf,
-    text: String,
-}
-
-impl MetricsLog {
-    fn open(path: &Path, keep_until: u64) -> Result<Self> {
-        let text = std::fs::read_to_string(path).unwrap_or_default();
-        let kept: String = text
-            .lines()
-            .filter(|l| {
-                serde_json::from_str::<serde_json::Value>(l)
-                    .ok()
-                    .and_then(|v| v["step"].as_u64())
-                    .is_some_and(|s| s <= keep_until)
-            })
-            .map(|l| format!("{l}\n"))
-            .collect();
-        let log = Self {
-            path: path.to_path_buf(),
-            text: kept,
-        };
-        crate::fsutil::write_atomic(&log.path, log.text.as_bytes())?;
-        Ok(log)
-    }
-
-    fn write(&mut self, row: &serde_json::Value) -> Result<()> {
-        self.text.push_str(&format!("{row}\n"));
-        crate::fsutil::write_atomic(&self.path, self.text.as_bytes())
-    }
-}
-
 fn save_checkpoint(
     out: &Path,
     state: &TrainState,
@@ -538,47 +472,15 @@ fn save_checkpoint(
     opt: &AdamW,
     contract: &ActionContract,
 ) -> Result<()> {
-    let name = format!("{CHECKPOINT_PREFIX}{:06}", state.step);
-    let tmp = out.join(format!(".{name}.tmp"));
-    let _ = std::fs::remove_dir_all(&tmp);
-    adapter.save(&tmp)?;
-    crate::fsutil::save_safetensors_atomic(&opt.state(), &tmp.join("optimizer.safetensors"))?;
-    contract.save(&tmp.join("contract.json"))?;
-    let json = serde_json::to_string_pretty(state).expect("state serializes");
-    crate::fsutil::write_atomic(&tmp.join("state.json"), json.as_bytes())?;
-    let dst = out.join(&name);
-    let _ = std::fs::remove_dir_all(&dst);
-    // The directory appears complete or not at all.
-    std::fs::rename(&tmp, &dst).map_err(|e| Error::io(&dst, e))
-}
-
-fn latest_checkpoint(out: &Path) -> Result<Option<PathBuf>> {
-    let Ok(entries) = std::fs::read_dir(out) else {
-        return Ok(None);
-    };
-    let mut best: Option<(u64, PathBuf)> = None;
-    for e in entries {
-        let e = e.map_err(|err| Error::io(out, err))?;
-        let name = e.file_name().to_string_lossy().into_owned();
-        if let Some(step) = name
-            .strip_prefix(CHECKPOINT_PREFIX)
-            .and_then(|s| s.parse().ok())
-        {
-            if best.as_ref().is_none_or(|(b, _)| step > *b) {
-                best = Some((step, e.path()));
-            }
-        }
-    }
-    Ok(best.map(|b| b.1))
+    super::checkpoint::save_checkpoint(out, state, opt, |tmp| {
+        adapter.save(tmp)?;
+        contract.save(&tmp.join("contract.json"))
+    })
+    .map(|_| ())
 }
 
 fn restore(dir: &Path, adapter: &LoraAdapter, opt: &mut AdamW) -> Result<TrainState> {
-    let sp = dir.join("state.json");
-    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-    let state: TrainState = serde_json::from_str(&text).map_err(|e| Error::Config {
-        path: sp.display().to_string(),
-        msg: e.to_string(),
-    })?;
+    let state = restore_state(dir, opt)?;
     let wp = dir.join(crate::model::lora::WEIGHTS_FILE);
     let tensors = candle_core::safetensors::load(&wp, &Device::Cpu)?;
     for p in &adapter.params {
@@ -592,22 +494,5 @@ fn restore(dir: &Path, adapter: &LoraAdapter, opt: &mut AdamW) -> Result<TrainSt
             var.set(saved)?;
         }
     }
-    let op = dir.join("optimizer.safetensors");
-    let ostate = candle_core::safetensors::load(&op, &Device::Cpu)?;
-    opt.restore(&ostate, state.step)?;
     Ok(state)
-}
-
-/// A small line plot of the loss per step.
-fn loss_svg(losses: &[(u64, f64)]) -> String {
-    let points = losses.iter().map(|&(s, l)| (s as f64, l)).collect();
-    crate::plot::line_chart(
-        "training loss (action-token NLL)",
-        "step",
-        "loss",
-        &[crate::plot::Series {
-            name: "train",
-            points,
-        }],
-    )
 }

@@ -1,0 +1,183 @@
+//! What every training loop of litevla writes beside its weights and shares: the step
+//! state, `metrics.jsonl` (truncated on resume), `checkpoint-N/` folders that appear whole or
+//! not at all, the newest checkpoint, the loss plot and the step progress bar. Used by the
+//! LoRA fine-tune (`train::trainer`) and the full-parameter pretraining (`pretrain`).
+
+use super::optim::AdamW;
+use crate::{Error, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+
+pub(crate) const CHECKPOINT_PREFIX: &str = "checkpoint-";
+pub(crate) const STATE_FILE: &str = "state.json";
+pub(crate) const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+
+/// The loop's position: the next step to take and the loss of every step taken.
+#[derive(Debug, Serialize, Deserialize)]
+pub(crate) struct TrainState {
+    pub(crate) step: u64,
+    pub(crate) seed: u64,
+    pub(crate) losses: Vec<(u64, f64)>,
+}
+
+/// `metrics.jsonl`, truncated on resume to the rows up to the checkpoint's step.
+pub(crate) struct MetricsLog {
+    path: PathBuf,
+    text: String,
+}
+
+impl MetricsLog {
+    pub(crate) fn open(path: &Path, keep_until: u64) -> Result<Self> {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let kept: String = text
+            .lines()
+            .filter(|l| {
+                serde_json::from_str::<serde_json::Value>(l)
+                    .ok()
+                    .and_then(|v| v["step"].as_u64())
+                    .is_some_and(|s| s <= keep_until)
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let log = Self {
+            path: path.to_path_buf(),
+            text: kept,
+        };
+        crate::fsutil::write_atomic(&log.path, log.text.as_bytes())?;
+        Ok(log)
+    }
+
+    pub(crate) fn write(&mut self, row: &serde_json::Value) -> Result<()> {
+        self.text.push_str(&format!("{row}\n"));
+        crate::fsutil::write_atomic(&self.path, self.text.as_bytes())
+    }
+}
+
+/// Writes `checkpoint-<step>/` under `out`: `write_weights` fills a temporary folder, then the
+/// optimizer state and `state.json` join it and the folder is renamed into place, so a
+/// kill at any point leaves either the whole checkpoint or none.
+pub(crate) fn save_checkpoint(
+    out: &Path,
+    state: &TrainState,
+    opt: &AdamW,
+    write_weights: impl FnOnce(&Path) -> Result<()>,
+) -> Result<PathBuf> {
+    let name = format!("{CHECKPOINT_PREFIX}{:06}", state.step);
+    let tmp = out.join(format!(".{name}.tmp"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    write_weights(&tmp)?;
+    crate::fsutil::save_safetensors_atomic(&opt.state(), &tmp.join(OPTIMIZER_FILE))?;
+    let json = serde_json::to_string_pretty(state).expect("state serializes");
+    crate::fsutil::write_atomic(&tmp.join(STATE_FILE), json.as_bytes())?;
+    let dst = out.join(&name);
+    let _ = std::fs::remove_dir_all(&dst);
+    std::fs::rename(&tmp, &dst).map_err(|e| Error::io(&dst, e))?;
+    Ok(dst)
+}
+
+/// Reads `state.json` and restores `opt` from a checkpoint folder.
+pub(crate) fn restore_state(dir: &Path, opt: &mut AdamW) -> Result<TrainState> {
+    let sp = dir.join(STATE_FILE);
+    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+    let state: TrainState = serde_json::from_str(&text).map_err(|e| Error::Config {
+        path: sp.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    let op = dir.join(OPTIMIZER_FILE);
+    let ostate = candle_core::safetensors::load(&op, &candle_core::Device::Cpu)?;
+    opt.restore(&ostate, state.step)?;
+    Ok(state)
+}
+
+/// Checkpoint folders under `out`, oldest first.
+pub(crate) fn checkpoints(out: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let Ok(entries) = std::fs::read_dir(out) else {
+        return Ok(Vec::new());
+    };
+    let mut found = Vec::new();
+    for e in entries {
+        let e = e.map_err(|err| Error::io(out, err))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if let Some(step) = name
+            .strip_prefix(CHECKPOINT_PREFIX)
+            .and_then(|s| s.parse().ok())
+        {
+            found.push((step, e.path()));
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+pub(crate) fn latest_checkpoint(out: &Path) -> Result<Option<PathBuf>> {
+    Ok(checkpoints(out)?.pop().map(|c| c.1))
+}
+
+/// The step progress bar (hidden without `progress`), with the loop's message and ETA.
+pub(crate) fn step_bar(total: u64, position: u64, progress: bool) -> ProgressBar {
+    let bar = if progress {
+        ProgressBar::new(total)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} step {pos}/{len} {msg} ETA {eta}")
+            .expect("valid template"),
+    );
+    bar.set_position(position);
+    bar
+}
+
+/// Global gradient-norm clip; `max_norm <= 0` disables it.
+pub(crate) fn clip(grads: &mut [candle_core::Tensor], max_norm: f64) -> Result<()> {
+    if max_norm <= 0.0 {
+        return Ok(());
+    }
+    let mut sq = 0.0f64;
+    for g in grads.iter() {
+        sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+    }
+    let norm = sq.sqrt();
+    if norm > max_norm {
+        for g in grads.iter_mut() {
+            *g = (&*g * (max_norm / (norm + 1e-6)))?;
+        }
+    }
+    Ok(())
+}
+
+/// A seed derived from (seed, x): per-step dropout masks, per-epoch permutations, scenes.
+pub(crate) fn mix(seed: u64, x: u64) -> u64 {
+    let mut h = Sha256::new();
+    h.update(seed.to_le_bytes());
+    h.update(x.to_le_bytes());
+    u64::from_le_bytes(h.finalize()[..8].try_into().expect("8 bytes"))
+}
+
+/// The k-th training sample: epoch k / n visits a fresh seeded permutation of the n items.
+pub(crate) fn sample_index(seed: u64, k: usize, n: usize) -> usize {
+    let epoch = (k / n) as u64;
+    let mut perm: Vec<usize> = (0..n).collect();
+    perm.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch) ^ 0x5eed));
+    perm[k % n]
+}
+
+/// A small line plot of the loss per step.
+pub(crate) fn loss_svg(title: &str, losses: &[(u64, f64)]) -> String {
+    let points = losses.iter().map(|&(s, l)| (s as f64, l)).collect();
+    crate::plot::line_chart(
+        title,
+        "step",
+        "loss",
+        &[crate::plot::Series {
+            name: "train",
+            points,
+        }],
+    )
+}

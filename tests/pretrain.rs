@@ -1,0 +1,204 @@
+//! `litevla pretrain` end to end on the tiny scaffold: resume after kill -9, and the inputs
+//! that must fail before any training.
+
+use litevla::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
+use litevla::pretrain::{pretrain, PretrainRecipe};
+use std::path::{Path, PathBuf};
+
+fn scaffold(root: &Path) -> PathBuf {
+    let base = root.join("tiny");
+    write_scaffold_with(
+        Preset::Tiny,
+        &base,
+        0,
+        WeightDtype::F32,
+        InitScheme::FanIn,
+        &indicatif::ProgressBar::hidden(),
+        false,
+    )
+    .unwrap();
+    base
+}
+
+/// A run small enough for CI: one frame of two questions per step.
+fn sets(base: &Path, out: &Path, extra: &[&str]) -> Vec<String> {
+    let mut v = vec![
+        format!("base_model={:?}", base.display().to_string()),
+        format!("output={:?}", out.display().to_string()),
+        "train.batch_size=1".into(),
+        "qa.questions_per_frame=2".into(),
+        "qa.eval_scenes=2".into(),
+        "train.eval_every=0".into(),
+        "train.log_every=1".into(),
+    ];
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v
+}
+
+fn recipe(base: &Path, out: &Path, extra: &[&str]) -> PretrainRecipe {
+    PretrainRecipe::parse(
+        litevla::pretrain::recipe::TINY,
+        "pretrain-tiny.toml",
+        &sets(base, out, extra),
+    )
+    .unwrap()
+}
+
+fn rows(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn cli(args: &[String]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn args_of(sets: Vec<String>) -> Vec<String> {
+    let mut args = vec!["pretrain".to_string()];
+    for s in sets {
+        args.push("--set".into());
+        args.push(s);
+    }
+    args
+}
+
+#[test]
+fn resume_after_kill_reaches_the_uninterrupted_loss_at_the_same_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = scaffold(tmp.path());
+    let extra = ["train.max_steps=8", "train.checkpoint_every=2"];
+    let whole = tmp.path().join("whole");
+    let s = pretrain(&recipe(&base, &whole, &extra), false, false).unwrap();
+    assert_eq!(s.steps, 8);
+
+    let killed = tmp.path().join("killed");
+    let args = args_of(sets(&base, &killed, &extra));
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+        .args(&args)
+        .stderr(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let ck = killed.join("checkpoint-000002");
+    let t0 = std::time::Instant::now();
+    while !ck.exists() {
+        assert!(t0.elapsed().as_secs() < 300, "no checkpoint appeared");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before the kill"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix: no cleanup runs.
+    child.wait().unwrap();
+    assert!(!killed.join("model").exists(), "killed after the end");
+    let mut resume = args.clone();
+    resume.push("--resume".into());
+    let out = cli(&resume);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (a, b) = (rows(&whole), rows(&killed));
+    // One row per step, 1..=8, in both: the resumed run neither repeats nor skips a step.
+    let steps = |r: &[serde_json::Value]| -> Vec<u64> {
+        r.iter().map(|x| x["step"].as_u64().unwrap()).collect()
+    };
+    assert_eq!(steps(&a), (1..=8).collect::<Vec<_>>());
+    assert_eq!(steps(&b), steps(&a));
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(killed.join("checkpoint-000008/state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["step"], 8);
+    let (la, lb) = (
+        a.last().unwrap()["loss"].as_f64().unwrap(),
+        b.last().unwrap()["loss"].as_f64().unwrap(),
+    );
+    assert!(
+        (la - lb).abs() <= 1e-5 * la.abs(),
+        "uninterrupted {la} vs resumed {lb}"
+    );
+    // The loss moved: the check compares trained runs, not two copies of the base.
+    let l1 = a[0]["loss"].as_f64().unwrap();
+    assert!((l1 - la).abs() > 1e-3, "step 1 {l1}, step 8 {la}");
+    // The output is a checkpoint the loader (and transformers) reads: HF layout.
+    for f in ["config.json", "model.safetensors", "tokenizer.json"] {
+        assert!(killed.join("model").join(f).is_file(), "{f}");
+    }
+    litevla::model::LoadedModel::load(
+        &killed.join("model").display().to_string(),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+}
+
+/// Runs the CLI expecting failure before training: non-zero exit, the message, no output.
+fn fails_before_training(args: Vec<String>, out: &Path, want: &[&str]) {
+    let o = cli(&args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "succeeded: {err}");
+    for w in want {
+        assert!(err.contains(w), "{w:?} not in: {err}");
+    }
+    assert!(!out.exists(), "{} was created", out.display());
+}
+
+#[test]
+fn bad_inputs_fail_with_a_clear_error_before_training() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = scaffold(tmp.path());
+    let out = tmp.path().join("run");
+
+    // A recipe file with an unknown key: the file and the key are named.
+    let file = tmp.path().join("bad.toml");
+    let text = litevla::pretrain::recipe::TINY.replace("[qa]\n", "[qa]\nquestion_per_frame = 2\n");
+    std::fs::write(&file, text).unwrap();
+    let mut args = vec![
+        "pretrain".to_string(),
+        "--recipe".into(),
+        file.display().to_string(),
+    ];
+    args.extend(args_of(sets(&base, &out, &[])).into_iter().skip(1));
+    fails_before_training(args, &out, &["bad.toml", "question_per_frame"]);
+
+    // A base that is not Idefics3.
+    let llava = tmp.path().join("llava");
+    std::fs::create_dir_all(&llava).unwrap();
+    for e in std::fs::read_dir(&base).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), llava.join(e.file_name())).unwrap();
+    }
+    let cfg = std::fs::read_to_string(llava.join("config.json"))
+        .unwrap()
+        .replace("\"idefics3\"", "\"llava\"");
+    std::fs::write(llava.join("config.json"), cfg).unwrap();
+    fails_before_training(
+        args_of(sets(&llava, &out, &[])),
+        &out,
+        &["llava", "idefics3"],
+    );
+
+    // A world that cannot place the requested objects: eight in a 2.5 m room.
+    fails_before_training(
+        args_of(sets(
+            &base,
+            &out,
+            &[
+                "world.room.min_size_m=2.5",
+                "world.room.max_size_m=2.5",
+                "world.room.min_objects=8",
+                "world.room.max_objects=8",
+            ],
+        )),
+        &out,
+        &["[world]", "too small for the object count"],
+    );
+}
