@@ -1,33 +1,18 @@
 //! `litevla fine-tune`: run a training recipe.
 
 use anyhow::Context;
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Debug, clap::Args)]
 pub struct FineTuneArgs {
-    /// Recipe TOML (docs/recipes.md); without it, the embedded demo recipe.
-    #[arg(long)]
-    pub recipe: Option<PathBuf>,
-    /// Override a recipe key, e.g. `--set train.max_steps=20` (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub sets: Vec<String>,
-    /// Continue from the newest checkpoint in the recipe's output folder.
-    #[arg(long)]
-    pub resume: bool,
+    /// The embedded default is the demo recipe (recipes/demo.toml).
+    #[command(flatten)]
+    pub recipe: super::recipe_args::RecipeArgs,
 }
 
-pub fn run(a: FineTuneArgs) -> anyhow::Result<ExitCode> {
-    let (text, origin) = match &a.recipe {
-        Some(p) => (
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            p.display().to_string(),
-        ),
-        None => (
-            crate::train::recipe::DEMO.to_string(),
-            "embedded demo recipe".into(),
-        ),
-    };
+pub fn run(args: FineTuneArgs) -> anyhow::Result<ExitCode> {
+    let a = &args.recipe;
+    let (text, origin) = a.text(crate::train::recipe::DEMO, "embedded demo recipe")?;
     let recipe = crate::train::Recipe::parse(&text, &origin, &a.sets)?;
     let s = crate::train::fine_tune(&recipe, a.resume, true)
         .with_context(|| format!("fine-tuning with {origin}"))?;

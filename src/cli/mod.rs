@@ -10,6 +10,7 @@ mod infer;
 mod merge;
 mod policy_args;
 mod pretrain;
+mod recipe_args;
 mod run;
 mod scaffold;
 mod sim;

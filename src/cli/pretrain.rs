@@ -1,33 +1,21 @@
 //! `litevla pretrain`: run a pretraining recipe.
 
 use anyhow::Context;
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Debug, clap::Args)]
 pub struct PretrainArgs {
-    /// Recipe TOML (docs/recipes.md); without it, the embedded recipes/pretrain-tiny.toml.
-    #[arg(long)]
-    pub recipe: Option<PathBuf>,
-    /// Override a recipe key, e.g. `--set train.max_steps=20` (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub sets: Vec<String>,
-    /// Continue from the newest checkpoint in the recipe's output folder.
-    #[arg(long)]
-    pub resume: bool,
+    /// The embedded default is recipes/pretrain-tiny.toml.
+    #[command(flatten)]
+    pub recipe: super::recipe_args::RecipeArgs,
 }
 
-pub fn run(a: PretrainArgs) -> anyhow::Result<ExitCode> {
-    let (text, origin) = match &a.recipe {
-        Some(p) => (
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            p.display().to_string(),
-        ),
-        None => (
-            crate::pretrain::recipe::TINY.to_string(),
-            "embedded pretrain-tiny recipe".into(),
-        ),
-    };
+pub fn run(args: PretrainArgs) -> anyhow::Result<ExitCode> {
+    let a = &args.recipe;
+    let (text, origin) = a.text(
+        crate::pretrain::recipe::TINY,
+        "embedded pretrain-tiny recipe",
+    )?;
     let recipe = crate::pretrain::PretrainRecipe::parse(&text, &origin, &a.sets)?;
     let s = crate::pretrain::pretrain(&recipe, a.resume, true)
         .with_context(|| format!("pretraining with {origin}"))?;

@@ -18,6 +18,29 @@ pub struct CheckpointFiles {
     pub generation: Option<PathBuf>,
 }
 
+impl CheckpointFiles {
+    /// The weight files, comma-separated, for messages.
+    pub fn weights_label(&self) -> String {
+        self.weights
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
+    /// Every weight file memory-mapped, read-only.
+    pub fn mmap_weights(&self) -> crate::Result<candle_core::safetensors::MmapedSafetensors> {
+        // SAFETY: read-only maps; litevla never writes a checkpoint in place (writes go to a
+        // temp file that is renamed).
+        unsafe { candle_core::safetensors::MmapedSafetensors::multi(&self.weights) }.map_err(|e| {
+            crate::Error::Weights {
+                path: self.weights_label(),
+                msg: e.to_string(),
+            }
+        })
+    }
+}
+
 const INDEX: &str = "model.safetensors.index.json";
 const SINGLE: &str = "model.safetensors";
 

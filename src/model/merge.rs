@@ -106,18 +106,8 @@ pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport>
         (adapter, scale)
     };
 
-    let weights_name = files
-        .weights
-        .iter()
-        .map(|p| p.display().to_string())
-        .collect::<Vec<_>>()
-        .join(", ");
-    // SAFETY: read-only maps; litevla never writes a checkpoint in place.
-    let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files.weights) }
-        .map_err(|e| Error::Weights {
-            path: weights_name.clone(),
-            msg: e.to_string(),
-        })?;
+    let weights_name = files.weights_label();
+    let st = files.mmap_weights()?;
     let load = |name: &str| {
         st.load(name, &Device::Cpu).map_err(|e| Error::Tensor {
             path: weights_name.clone(),

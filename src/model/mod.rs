@@ -62,18 +62,8 @@ impl LoadedModel {
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let names = files
-            .weights
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ");
-        // SAFETY: read-only maps; litevla never writes a checkpoint in place.
-        let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files.weights) }
-            .map_err(|e| crate::Error::Weights {
-                path: names.clone(),
-                msg: e.to_string(),
-            })?;
+        let names = files.weights_label();
+        let st = files.mmap_weights()?;
         let stored = st.tensors().len();
         if stored != vars.len() {
             return Err(crate::Error::Weights {

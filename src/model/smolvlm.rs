@@ -41,12 +41,7 @@ impl SmolVlm {
         cfg: &Idefics3Config,
         device: &Device,
     ) -> crate::Result<Self> {
-        let names = files
-            .weights
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ");
+        let names = files.weights_label();
         let wrap = |e: candle_core::Error| crate::Error::Weights {
             path: names.clone(),
             msg: e.to_string(),

@@ -82,13 +82,8 @@ impl PretrainRecipe {
         if self.scene_seed == self.eval_seed {
             return Err("scene_seed and eval_seed must differ (held-out scenes)".into());
         }
-        let o = &self.optimizer;
-        if !(o.lr > 0.0 && (0.0..1.0).contains(&o.beta1) && (0.0..1.0).contains(&o.beta2)) {
-            return Err("optimizer: lr > 0 and betas in [0, 1) required".into());
-        }
-        if !(0.0..=1.0).contains(&self.schedule.min_lr_ratio) {
-            return Err("schedule.min_lr_ratio must be in [0, 1]".into());
-        }
+        self.optimizer.check()?;
+        self.schedule.check()?;
         self.world.validate().map_err(|e| format!("[world]: {e}"))?;
         Ok(())
     }

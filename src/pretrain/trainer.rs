@@ -8,8 +8,7 @@ use crate::model::{LoadedModel, Mode};
 use crate::sim::qa::{parse_bearing, Qa, QuestionKind, Scene};
 use crate::sim::{episode_seed, SimConfig};
 use crate::train::checkpoint::{
-    checkpoints, clip, latest_checkpoint, loss_svg, mix, restore_state, save_checkpoint, step_bar,
-    MetricsLog, TrainState,
+    checkpoints, clip, loss_svg, mix, save_checkpoint, start_or_resume, step_bar, MetricsLog,
 };
 use crate::train::optim::AdamW;
 use crate::train::trainer::supervised_logits;
@@ -126,18 +125,9 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
         .collect::<Result<_>>()?;
 
     let mut opt = AdamW::new(&plain)?;
-    let mut state = TrainState {
-        step: 0,
-        seed: recipe.seed,
-        losses: Vec::new(),
-    };
-    if resume {
-        if let Some(ck) = latest_checkpoint(out)? {
-            state = restore_state(&ck, &mut opt)?;
-            load_weights(&ck.join(WEIGHTS), &vars)?;
-            tracing::info!("resumed from {} at step {}", ck.display(), state.step);
-        }
-    }
+    let mut state = start_or_resume(out, resume, recipe.seed, &mut opt, |ck| {
+        load_weights(&ck.join(WEIGHTS), &vars)
+    })?;
     let mut metrics = MetricsLog::open(&out.join("metrics.jsonl"), state.step)?;
     let total = t.max_steps;
     let bar = step_bar(total, state.step, progress);

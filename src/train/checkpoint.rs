@@ -81,8 +81,32 @@ pub(crate) fn save_checkpoint(
     Ok(dst)
 }
 
+/// A fresh state at step 0, or with `resume` the newest checkpoint's: `opt` restored and
+/// `restore_weights` called with the checkpoint folder.
+pub(crate) fn start_or_resume(
+    out: &Path,
+    resume: bool,
+    seed: u64,
+    opt: &mut AdamW,
+    restore_weights: impl FnOnce(&Path) -> Result<()>,
+) -> Result<TrainState> {
+    if resume {
+        if let Some(ck) = latest_checkpoint(out)? {
+            let state = restore_state(&ck, opt)?;
+            restore_weights(&ck)?;
+            tracing::info!("resumed from {} at step {}", ck.display(), state.step);
+            return Ok(state);
+        }
+    }
+    Ok(TrainState {
+        step: 0,
+        seed,
+        losses: Vec::new(),
+    })
+}
+
 /// Reads `state.json` and restores `opt` from a checkpoint folder.
-pub(crate) fn restore_state(dir: &Path, opt: &mut AdamW) -> Result<TrainState> {
+fn restore_state(dir: &Path, opt: &mut AdamW) -> Result<TrainState> {
     let sp = dir.join(STATE_FILE);
     let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
     let state: TrainState = serde_json::from_str(&text).map_err(|e| Error::Config {

@@ -149,14 +149,8 @@ impl Recipe {
         if t.max_steps == 0 && t.max_epochs == 0 {
             return Err("set train.max_steps or train.max_epochs".into());
         }
-        let o = &self.optimizer;
-        if !(o.lr > 0.0 && (0.0..1.0).contains(&o.beta1) && (0.0..1.0).contains(&o.beta2)) {
-            return Err("optimizer: lr > 0 and betas in [0, 1) required".into());
-        }
-        if !(0.0..=1.0).contains(&self.schedule.min_lr_ratio) {
-            return Err("schedule.min_lr_ratio must be in [0, 1]".into());
-        }
-        Ok(())
+        self.optimizer.check()?;
+        self.schedule.check()
     }
 
     /// Learning rate at optimizer step `step` (0-based) of `total`.
@@ -165,7 +159,24 @@ impl Recipe {
     }
 }
 
+impl AdamWRecipe {
+    pub(crate) fn check(&self) -> std::result::Result<(), String> {
+        if !(self.lr > 0.0 && (0.0..1.0).contains(&self.beta1) && (0.0..1.0).contains(&self.beta2))
+        {
+            return Err("optimizer: lr > 0 and betas in [0, 1) required".into());
+        }
+        Ok(())
+    }
+}
+
 impl ScheduleRecipe {
+    pub(crate) fn check(&self) -> std::result::Result<(), String> {
+        if !(0.0..=1.0).contains(&self.min_lr_ratio) {
+            return Err("schedule.min_lr_ratio must be in [0, 1]".into());
+        }
+        Ok(())
+    }
+
     /// Learning rate at optimizer step `step` (0-based) of `total`, peaking at `lr`.
     pub fn lr_at(&self, lr: f64, step: u64, total: u64) -> f64 {
         let w = self.warmup_steps;

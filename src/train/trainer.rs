@@ -2,8 +2,7 @@
 //! then AdamW steps on the LoRA factors, with validation, metrics and resumable checkpoints.
 
 use super::checkpoint::{
-    clip, latest_checkpoint, loss_svg, mix, restore_state, sample_index, step_bar, MetricsLog,
-    TrainState,
+    clip, loss_svg, mix, sample_index, start_or_resume, step_bar, MetricsLog, TrainState,
 };
 use super::optim::AdamW;
 use super::recipe::Recipe;
@@ -150,17 +149,9 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
     };
 
     let mut opt = AdamW::new(&vars)?;
-    let mut state = TrainState {
-        step: 0,
-        seed: recipe.seed,
-        losses: Vec::new(),
-    };
-    if resume {
-        if let Some(ck) = latest_checkpoint(out)? {
-            state = restore(&ck, &adapter, &mut opt)?;
-            tracing::info!("resumed from {} at step {}", ck.display(), state.step);
-        }
-    }
+    let mut state = start_or_resume(out, resume, recipe.seed, &mut opt, |ck| {
+        restore_adapter(ck, &adapter)
+    })?;
     let metrics_path = out.join("metrics.jsonl");
     let mut metrics = MetricsLog::open(&metrics_path, state.step)?;
     let baseline = Baseline::new(&train);
@@ -479,8 +470,7 @@ fn save_checkpoint(
     .map(|_| ())
 }
 
-fn restore(dir: &Path, adapter: &LoraAdapter, opt: &mut AdamW) -> Result<TrainState> {
-    let state = restore_state(dir, opt)?;
+fn restore_adapter(dir: &Path, adapter: &LoraAdapter) -> Result<()> {
     let wp = dir.join(crate::model::lora::WEIGHTS_FILE);
     let tensors = candle_core::safetensors::load(&wp, &Device::Cpu)?;
     for p in &adapter.params {
@@ -494,5 +484,5 @@ fn restore(dir: &Path, adapter: &LoraAdapter, opt: &mut AdamW) -> Result<TrainSt
             var.set(saved)?;
         }
     }
-    Ok(state)
+    Ok(())
 }
