@@ -8,6 +8,7 @@ pub mod demo;
 pub mod error;
 pub mod export;
 pub mod fsutil;
+pub mod import;
 pub mod model;
 pub mod plot;
 pub mod policy;

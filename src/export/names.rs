@@ -254,14 +254,29 @@ pub fn map(hf: &str) -> Option<(&'static NameRule, String)> {
 /// layout to llama.cpp's interleaved pairs (convert_hf_to_gguf.py `LlamaModel.permute`):
 /// `out[h*hd + 2i + j] = in[h*hd + j*hd/2 + i]`.
 pub fn permute_rows(w: &[f32], heads: usize, cols: usize) -> Vec<f32> {
+    move_rows(w, heads, cols, |pair, half| (pair, half))
+}
+
+/// The inverse of [`permute_rows`]: a GGUF q/k projection back in HF's layout.
+pub fn unpermute_rows(w: &[f32], heads: usize, cols: usize) -> Vec<f32> {
+    move_rows(w, heads, cols, |pair, half| (half, pair))
+}
+
+/// Copies row `src` to row `dst` for every head, where `pick(pair, half)` gives `(dst, src)`
+/// from a row's index in interleaved-pair order and in rotate-half order.
+fn move_rows(
+    w: &[f32],
+    heads: usize,
+    cols: usize,
+    pick: impl Fn(usize, usize) -> (usize, usize),
+) -> Vec<f32> {
     let rows = w.len() / cols;
     let hd = rows / heads;
     let mut out = vec![0f32; w.len()];
     for h in 0..heads {
         for i in 0..hd / 2 {
             for j in 0..2 {
-                let dst = h * hd + 2 * i + j;
-                let src = h * hd + j * (hd / 2) + i;
+                let (dst, src) = pick(h * hd + 2 * i + j, h * hd + j * (hd / 2) + i);
                 out[dst * cols..(dst + 1) * cols].copy_from_slice(&w[src * cols..(src + 1) * cols]);
             }
         }
@@ -290,5 +305,7 @@ mod tests {
         // rows = 8 (nh = 2, head_dim 4), cols = 1, rows labelled 0..8.
         let w: Vec<f32> = (0..8).map(|x| x as f32).collect();
         assert_eq!(permute_rows(&w, 2, 1), vec![0., 2., 1., 3., 4., 6., 5., 7.]);
+        let w: Vec<f32> = (0..48).map(|x| x as f32).collect();
+        assert_eq!(unpermute_rows(&permute_rows(&w, 3, 2), 3, 2), w);
     }
 }

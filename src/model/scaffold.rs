@@ -399,6 +399,8 @@ struct LazyTensor<'a> {
     spec: &'a TensorSpec,
     init: Init,
     key: [u8; 32],
+    /// Pretrained values of the leading elements (whole rows); the rest keep their draw.
+    given: &'a [f32],
     dtype: WeightDtype,
     progress: &'a ProgressBar,
 }
@@ -407,14 +409,16 @@ impl LazyTensor<'_> {
     fn fill_block(&self, block: usize, out: &mut [u8]) {
         let mut rng = ChaCha8Rng::from_seed(self.key);
         rng.set_stream(block as u64);
-        let size = self.dtype.size();
-        for chunk in out.chunks_exact_mut(size) {
+        for chunk in out.chunks_exact_mut(self.dtype.size()) {
             let z: f32 = StandardNormal.sample(&mut rng);
-            let x = self.init.apply(z);
-            match self.dtype {
-                WeightDtype::F32 => chunk.copy_from_slice(&x.to_le_bytes()),
-                WeightDtype::Bf16 => chunk.copy_from_slice(&half::bf16::from_f32(x).to_le_bytes()),
-            }
+            self.put(chunk, self.init.apply(z));
+        }
+    }
+
+    fn put(&self, chunk: &mut [u8], x: f32) {
+        match self.dtype {
+            WeightDtype::F32 => chunk.copy_from_slice(&x.to_le_bytes()),
+            WeightDtype::Bf16 => chunk.copy_from_slice(&half::bf16::from_f32(x).to_le_bytes()),
         }
     }
 }
@@ -432,7 +436,12 @@ impl View for LazyTensor<'_> {
     fn data(&self) -> Cow<'_, [u8]> {
         let mut buf = vec![0u8; self.data_len()];
         let block_bytes = BLOCK * self.dtype.size();
-        let blocks: Vec<(usize, &mut [u8])> = buf.chunks_mut(block_bytes).enumerate().collect();
+        // Blocks wholly covered by given values are not drawn.
+        let blocks: Vec<(usize, &mut [u8])> = buf
+            .chunks_mut(block_bytes)
+            .enumerate()
+            .filter(|(i, _)| (i + 1) * BLOCK > self.given.len())
+            .collect();
         let threads = std::thread::available_parallelism()
             .map_or(1, |n| n.get())
             .min(blocks.len());
@@ -456,32 +465,70 @@ impl View for LazyTensor<'_> {
                 }
             });
         }
+        for (chunk, &x) in buf.chunks_exact_mut(self.dtype.size()).zip(self.given) {
+            self.put(chunk, x);
+        }
         self.progress.inc(self.spec.numel() as u64);
         Cow::Owned(buf)
     }
 }
 
-fn write_weights(
-    cfg: &Idefics3Config,
-    path: &Path,
-    seed: u64,
-    dtype: WeightDtype,
-    scheme: InitScheme,
-    progress: &ProgressBar,
-) -> Result<()> {
+fn write_weights(cfg: &Idefics3Config, path: &Path, spec: &ScaffoldSpec<'_>) -> Result<()> {
+    let (seed, dtype, scheme, progress) = (spec.seed, spec.dtype, spec.init, spec.progress);
     let inventory = tensor_inventory(cfg);
+    let by_name: HashMap<&str, &TensorSpec> =
+        inventory.iter().map(|s| (s.name.as_str(), s)).collect();
+    if let Some(text) = spec.text {
+        for (name, values) in text.tensors.iter() {
+            let Some(t) = by_name.get(name.as_str()) else {
+                return Err(Error::Invalid(format!(
+                    "pretrained tensor {name} is not part of the {} checkpoint",
+                    cfg.model_type
+                )));
+            };
+            let row: usize = t.shape[1..].iter().product();
+            if values.len() > t.numel() || values.len() % row != 0 {
+                return Err(Error::Invalid(format!(
+                    "pretrained tensor {name}: {} values do not fill whole rows of {:?}",
+                    values.len(),
+                    t.shape
+                )));
+            }
+        }
+        for (name, from) in text.copies.iter() {
+            match (by_name.get(name.as_str()), by_name.get(from.as_str())) {
+                (Some(a), Some(b)) if a.shape == b.shape => {}
+                _ => {
+                    return Err(Error::Invalid(format!(
+                        "cannot fill {name} from {from}: not two tensors of one shape"
+                    )))
+                }
+            }
+        }
+    }
     progress.set_length(inventory.iter().map(|s| s.numel() as u64).sum());
     progress.set_position(0);
-    progress.set_message("random weights");
-    let tensors = inventory.iter().map(|spec| {
+    progress.set_message(if spec.text.is_some() {
+        "weights"
+    } else {
+        "random weights"
+    });
+    let tensors = inventory.iter().map(|t| {
+        // A copied tensor draws from its source's stream and takes its source's given values.
+        let source = spec.text.and_then(|p| p.copies.get(&t.name));
+        let from = by_name[source.unwrap_or(&t.name).as_str()];
         let view = LazyTensor {
-            spec,
-            init: scheme.init(spec),
-            key: tensor_key(seed, &spec.name),
+            spec: t,
+            init: scheme.init(from),
+            key: tensor_key(seed, &from.name),
+            given: spec
+                .text
+                .and_then(|p| p.tensors.get(&from.name))
+                .map_or(&[][..], Vec::as_slice),
             dtype,
             progress,
         };
-        (spec.name.clone(), view)
+        (t.name.clone(), view)
     });
     // transformers refuses safetensors without a "format" it knows.
     let mut metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
@@ -489,6 +536,9 @@ fn write_weights(
     // committed fixtures were made from (their sha256 is checked).
     if scheme != InitScheme::Hf {
         metadata.insert("litevla.init".into(), scheme.name().into());
+    }
+    if let Some(text) = spec.text {
+        metadata.insert("litevla.text_from".into(), text.source.clone());
     }
     safetensors::tensor::serialize_to_file(tensors, Some(metadata), path).map_err(|e| {
         Error::Tensor {
@@ -660,12 +710,14 @@ fn processor_config_json(cfg: &Idefics3Config) -> Value {
 
 /// `generation_config.json` as the real checkpoint has it: greedy, stop on `<end_of_utterance>`
 /// (bos 0 is inert: the chat template starts with `<|im_start|>` itself).
-fn generation_config_json(cfg: &Idefics3Config) -> Value {
+/// With pretrained SmolLM2 text, `<|im_end|>` (id 2, how SmolLM2-Instruct ends a turn) stops too.
+fn generation_config_json(cfg: &Idefics3Config, pretrained: bool) -> Value {
     let eou = cfg.text_config.vocab_size - 1;
+    let eos = if pretrained { json!([eou, 2]) } else { json!(eou) };
     json!({
         "_from_model_config": true,
         "bos_token_id": 0,
-        "eos_token_id": eou,
+        "eos_token_id": eos,
         "pad_token_id": 2,
     })
 }
@@ -713,20 +765,66 @@ pub fn write_scaffold_with(
     progress: &ProgressBar,
     force: bool,
 ) -> Result<()> {
+    let spec = ScaffoldSpec {
+        preset,
+        seed,
+        dtype,
+        init,
+        text: None,
+        progress,
+    };
+    write_scaffold_spec(&spec, out_dir, force)
+}
+
+/// Pretrained text weights and their tokenizer, placed into a scaffold (see `crate::import`).
+pub struct PretrainedText {
+    /// HF name -> row-major values of the tensor's leading rows; rows beyond them (SmolVLM's
+    /// added tokens) keep the scaffold's seeded draw.
+    pub tensors: HashMap<String, Vec<f32>>,
+    /// HF name -> the tensor whose values (drawn and given) it repeats: an untied lm_head
+    /// filled from tied embeddings.
+    pub copies: HashMap<String, String>,
+    /// The full tokenizer, SmolVLM's added tokens included.
+    pub tokenizer: tokenizers::Tokenizer,
+    /// Where the weights came from, recorded in the safetensors metadata.
+    pub source: String,
+}
+
+/// Everything that decides a scaffold's bytes.
+pub struct ScaffoldSpec<'a> {
+    pub preset: Preset,
+    pub seed: u64,
+    pub dtype: WeightDtype,
+    pub init: InitScheme,
+    pub text: Option<&'a PretrainedText>,
+    pub progress: &'a ProgressBar,
+}
+
+/// Write the checkpoint `spec` describes into `out_dir`, atomically (see
+/// [`write_scaffold_with`]).
+pub fn write_scaffold_spec(spec: &ScaffoldSpec<'_>, out_dir: &Path, force: bool) -> Result<()> {
+    let progress = spec.progress;
     let staging = crate::fsutil::StagedDir::begin(out_dir, force, "scaffold")?;
     let dir = staging.path();
 
-    let mut cfg = preset.config();
-    cfg.torch_dtype = Some(dtype.torch_name().into());
+    let mut cfg = spec.preset.config();
+    cfg.torch_dtype = Some(spec.dtype.torch_name().into());
 
-    progress.set_message("training tokenizer");
-    let bpe_vocab = cfg.text_config.vocab_size - tokenizer::N_ADDED;
-    let tok = tokenizer::build_tokenizer(bpe_vocab)?;
-    write_text(dir, "tokenizer.json", &tokenizer::tokenizer_json(&tok)?)?;
+    let trained;
+    let tok = match spec.text {
+        Some(t) => &t.tokenizer,
+        None => {
+            progress.set_message("training tokenizer");
+            let bpe_vocab = cfg.text_config.vocab_size - tokenizer::N_ADDED;
+            trained = tokenizer::build_tokenizer(bpe_vocab)?;
+            &trained
+        }
+    };
+    write_text(dir, "tokenizer.json", &tokenizer::tokenizer_json(tok)?)?;
     write_json(
         dir,
         "tokenizer_config.json",
-        &tokenizer::tokenizer_config(&tok, cfg.text_config.max_position_embeddings),
+        &tokenizer::tokenizer_config(tok, cfg.text_config.max_position_embeddings),
     )?;
     write_json(
         dir,
@@ -747,9 +845,13 @@ pub fn write_scaffold_with(
         &preprocessor_config_json(&cfg),
     )?;
     write_json(dir, "processor_config.json", &processor_config_json(&cfg))?;
-    write_json(dir, "generation_config.json", &generation_config_json(&cfg))?;
+    write_json(
+        dir,
+        "generation_config.json",
+        &generation_config_json(&cfg, spec.text.is_some()),
+    )?;
     let weights = dir.join("model.safetensors");
-    write_weights(&cfg, &weights, seed, dtype, init, progress)?;
+    write_weights(&cfg, &weights, spec)?;
     // The safetensors writer goes through a 0600 temp file; give it the mode the other files got.
     let mode = std::fs::metadata(dir.join("config.json"))
         .map_err(|e| Error::io(dir, e))?
@@ -805,6 +907,7 @@ mod tests {
             spec: &spec,
             init: spec.init,
             key: tensor_key(7, "x"),
+            given: &[],
             dtype: WeightDtype::F32,
             progress: &bar,
         };

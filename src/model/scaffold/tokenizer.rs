@@ -105,14 +105,7 @@ pub fn build_tokenizer(bpe_vocab_size: usize) -> Result<Tokenizer> {
         )));
     }
     let mut tokenizer = Tokenizer::new(BPE::default());
-    // SmolLM2: no normalizer; Digits(individual) then GPT-2 ByteLevel; ByteLevel post-processor
-    // (offsets only) and decoder.
-    tokenizer.with_pre_tokenizer(Some(Sequence::new(vec![
-        Digits::new(true).into(),
-        ByteLevel::new(false, true, true).into(),
-    ])));
-    tokenizer.with_post_processor(Some(ByteLevel::new(true, false, true)));
-    tokenizer.with_decoder(Some(ByteLevelDecoder::new(true, true, true)));
+    smollm2_pipeline(&mut tokenizer);
 
     let specials: Vec<AddedToken> = SMOLLM2_SPECIALS
         .iter()
@@ -139,6 +132,24 @@ pub fn build_tokenizer(bpe_vocab_size: usize) -> Result<Tokenizer> {
         )));
     }
 
+    add_smolvlm_tokens(&mut tokenizer, bpe_vocab_size)?;
+    Ok(tokenizer)
+}
+
+/// SmolLM2's pipeline around a BPE model: no normalizer; Digits(individual) then GPT-2
+/// ByteLevel; ByteLevel post-processor (offsets only) and decoder.
+pub fn smollm2_pipeline(tokenizer: &mut Tokenizer) {
+    tokenizer.with_pre_tokenizer(Some(Sequence::new(vec![
+        Digits::new(true).into(),
+        ByteLevel::new(false, true, true).into(),
+    ])));
+    tokenizer.with_post_processor(Some(ByteLevel::new(true, false, true)));
+    tokenizer.with_decoder(Some(ByteLevelDecoder::new(true, true, true)));
+}
+
+/// Append SmolVLM's 128 added tokens (special, not normalized) after a BPE block of
+/// `bpe_vocab_size` ids, checking that each lands on its id.
+pub fn add_smolvlm_tokens(tokenizer: &mut Tokenizer, bpe_vocab_size: usize) -> Result<()> {
     let added: Vec<AddedToken> = added_tokens()
         .into_iter()
         .map(|s| AddedToken::from(s, true))
@@ -155,7 +166,7 @@ pub fn build_tokenizer(bpe_vocab_size: usize) -> Result<Tokenizer> {
             )));
         }
     }
-    Ok(tokenizer)
+    Ok(())
 }
 
 /// `tokenizer.json` text (pretty, as HF writes it). Byte-identical for equal tokenizers.
