@@ -5,6 +5,7 @@ mod bench_train;
 mod data;
 mod demo;
 mod export;
+mod fidelity;
 mod fine_tune;
 mod infer;
 mod merge;
@@ -56,6 +57,9 @@ pub enum Command {
     /// The action-drift gate: reference vs candidate on held-out frames (exit 0 pass, 1 fail,
     /// 2 could not run).
     Validate(validate::ValidateArgs),
+    /// Text fidelity of quantized GGUFs against a reference GGUF: top-1 agreement and mean KL
+    /// divergence (llama.cpp's --kl-divergence) over every position of a prompt set.
+    Fidelity(fidelity::FidelityArgs),
     /// Median fine-tune step time and peak RSS (one frame, paper's LoRA) vs PyTorch + PEFT.
     BenchTrain(bench_train::BenchTrainArgs),
     /// The ROS 2 node: camera in, cmd_vel out at a steady heartbeat, zero on every fault.
@@ -91,6 +95,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Validate(a) => validate::run(a),
         Command::Bench(a) => bench::run(a),
         Command::BenchTrain(a) => bench_train::run(a),
+        Command::Fidelity(a) => fidelity::run(a),
         Command::Run(a) => run::run(*a),
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod llama;
+pub mod text;
 
 pub use llama::{LayoutChunk, LlamaPolicy};
 

@@ -1,6 +1,7 @@
 //! The action-drift gate: run a reference and a candidate policy on the same held-out frames
 //! and measure how differently they drive, next to how well each drives, against thresholds.
 
+pub mod fidelity;
 mod report;
 pub mod sensitivity;
 
