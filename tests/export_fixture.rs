@@ -4,6 +4,8 @@
 //! Equal F32 tensor bytes also mean llama.cpp's quantizer gets the same input from both, so the
 //! quantized files' tensors are the same too.
 
+mod common;
+
 use candle_core::quantized::gguf_file::{Content, Value};
 use indicatif::ProgressBar;
 use litevla::export::{export, ExportOptions, Quant};
@@ -125,6 +127,22 @@ fn compare(ours: &Path, want: &Json, differences: &mut Vec<String>) {
     }
 }
 
+/// Every difference from convert is one of [`EXPECTED_DIFFERENCES`].
+fn assert_only_expected(differences: &[String]) {
+    let unexpected: Vec<&String> = differences
+        .iter()
+        .filter(|d| {
+            !EXPECTED_DIFFERENCES
+                .iter()
+                .any(|(k, _)| d.contains(&format!(": {k}: ")))
+        })
+        .collect();
+    assert!(
+        unexpected.is_empty(),
+        "differences from convert: {unexpected:#?}"
+    );
+}
+
 #[test]
 fn export_matches_stock_convert() {
     let fixture: Json =
@@ -166,18 +184,7 @@ fn export_matches_stock_convert() {
             &mut differences,
         );
     }
-    let unexpected: Vec<&String> = differences
-        .iter()
-        .filter(|d| {
-            !EXPECTED_DIFFERENCES
-                .iter()
-                .any(|(k, _)| d.contains(&format!(": {k}: ")))
-        })
-        .collect();
-    assert!(
-        unexpected.is_empty(),
-        "differences from convert: {unexpected:#?}"
-    );
+    assert_only_expected(&differences);
     // Each listed difference is real (the list does not hide keys that now agree).
     for (k, _) in EXPECTED_DIFFERENCES {
         assert!(
@@ -185,6 +192,38 @@ fn export_matches_stock_convert() {
             "{k} now agrees"
         );
     }
+}
+
+/// The real-text 256M (tests/common/real_text.rs): its text GGUF against stock convert with NO
+/// pre-tokenizer patch (tests/fixtures/real_text/convert_text_f32.json), so the tokenizer the
+/// import rebuilt hashes to SmolLM's `smollm` and every key and tensor agrees.
+#[test]
+fn real_text_export_matches_unpatched_stock_convert() {
+    let Some(model) = common::real_text::checkpoint() else {
+        return;
+    };
+    let path = common::real_text::fixture_dir().join("convert_text_f32.json");
+    let fixture: Json = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    assert!(
+        fixture["patch"].is_null(),
+        "the fixture was made without a patch"
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let opts = ExportOptions {
+        model: model.to_path_buf(),
+        out_dir: tmp.path().join("export"),
+        name: None,
+        quant: Quant::F32,
+        // The mmproj is scaffolded vision (covered by the tiny fixture): the cheapest type.
+        mmproj_quant: Some(Quant::F16),
+        overrides: vec![],
+        contract: None,
+        threads: 2,
+    };
+    let r = export(&opts, &ProgressBar::hidden()).unwrap();
+    let mut differences = Vec::new();
+    compare(&r.text, &fixture["files"]["text-f32"], &mut differences);
+    assert_only_expected(&differences);
 }
 
 fn tiny(dir: &Path) -> std::path::PathBuf {

@@ -7,7 +7,6 @@ mod common;
 use candle_core::{Device, Tensor};
 use indicatif::ProgressBar;
 use litevla::export::{export, ExportOptions, Quant};
-use litevla::model::Mode;
 use litevla::runtime::text::TextGguf;
 use litevla::validate::fidelity::{measure, read_prompts};
 use std::path::Path;
@@ -31,24 +30,14 @@ fn fidelity_scores_files_of_the_tiny_scaffold() {
     };
     let (f32_file, q4) = (gguf(Quant::F32), gguf(Quant::Q4KM));
 
-    let prompts_file = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fidelity/prompts.txt");
+    let prompts_file =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fidelity/prompts.txt");
     let prompts = read_prompts(&prompts_file).unwrap();
     let text = TextGguf::open(&f32_file, 2).unwrap();
     let ids = text.tokenize(&prompts[0]);
     assert_eq!(ids, lm.processor.tokenize(&prompts[0]).unwrap());
     let got = text.logits(&ids).unwrap();
-    let input = Tensor::new(ids.as_slice(), &Device::Cpu)
-        .unwrap()
-        .unsqueeze(0)
-        .unwrap();
-    let mut cache = lm.model.text.new_cache();
-    let h = lm
-        .model
-        .forward(&input, None, &mut cache, Mode::Infer)
-        .unwrap()
-        .squeeze(0)
-        .unwrap();
-    let want = lm.model.text.logits(&h).unwrap();
+    let want = common::model::all_logits(&lm, &ids, None);
     let got = Tensor::from_vec(got, want.dims(), &Device::Cpu).unwrap();
     let diff = common::model::max_diff(&got, &want);
     assert!(diff < 1e-2, "llama.cpp F32 vs candle logits: {diff}");

@@ -37,7 +37,10 @@ fn every_type_dequantizes_to_gguf_py_values() {
             .zip(&want)
             .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
         // gguf-py computes in numpy float32 in a different order: equal up to rounding.
-        assert!(diff <= scale * 1e-6, "{name}: max diff {diff} (scale {scale})");
+        assert!(
+            diff <= scale * 1e-6,
+            "{name}: max diff {diff} (scale {scale})"
+        );
         assert!(scale > 0.0, "{name}: all zero");
     }
 }
@@ -64,7 +67,10 @@ fn a_file_that_does_not_fit_the_preset_is_refused_by_key() {
         .check_llama(&Preset::SmolVlm256m.config().text_config, N_ADDED)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("llama.block_count") && e.contains("small.gguf"), "{e}");
+    assert!(
+        e.contains("llama.block_count") && e.contains("small.gguf"),
+        "{e}"
+    );
 
     let dir = tempfile::tempdir().unwrap();
     let junk = dir.path().join("junk.gguf");

@@ -6,7 +6,9 @@
 //! What lands where, for a SmolLM2-135M GGUF into the `smolvlm-256m` preset:
 //! - every text tensor, dequantized to F32 and with q/k rows back in HF order;
 //! - `embed_tokens` rows 0..49152 from `token_embd`; the rows of SmolVLM's 128 added tokens
-//!   (49152..49280) keep the scaffold's seeded N(0, initializer_range) draw;
+//!   (49152..49280) are the mean of those rows (transformers' `mean_resizing` without its
+//!   sampling): as lm_head rows they score the average logit, far below a real answer, where
+//!   random rows won greedy steps (measured: a reserved token beat "Paris" by 5e-4);
 //! - `lm_head`: the file's `output.weight` if it has one, else (tied, as SmolLM2) a copy of the
 //!   whole `embed_tokens`, added rows included, so the checkpoint computes what the tied model
 //!   computes;
@@ -78,7 +80,11 @@ pub fn read_text(
             });
         }
         *types.entry(format!("{:?}", r.stored)).or_insert(0) += 1;
-        tensors.insert(r.hf, r.tensor.data);
+        let mut data = r.tensor.data;
+        if r.tensor.shape == bpe_rows {
+            append_mean_rows(&mut data, t.hidden_size, N_ADDED);
+        }
+        tensors.insert(r.hf, data);
     }
     let tied = !tensors.contains_key(LM_HEAD);
     let mut copies = HashMap::new();
@@ -92,15 +98,11 @@ pub fn read_text(
         tokens: g.array("tokenizer.ggml.tokens")?.len(),
         merges: g.array("tokenizer.ggml.merges")?.len(),
     };
-    let source = gguf_path
-        .file_name()
-        .map_or_else(|| gguf_path.display().to_string(), |n| n.to_string_lossy().into_owned());
     Ok((
         PretrainedText {
             tensors,
             copies,
             tokenizer,
-            source,
         },
         summary,
     ))
@@ -121,4 +123,29 @@ pub fn scaffold_with_text(
     };
     scaffold::write_scaffold_spec(&spec, out_dir, force)?;
     Ok(summary)
+}
+
+/// Append `n` copies of the mean row of `data` (rows of `cols` values).
+fn append_mean_rows(data: &mut Vec<f32>, cols: usize, n: usize) {
+    let rows = data.len() / cols;
+    let mut mean = vec![0f64; cols];
+    for row in data.chunks_exact(cols) {
+        for (m, &x) in mean.iter_mut().zip(row) {
+            *m += x as f64;
+        }
+    }
+    let mean: Vec<f32> = mean.iter().map(|m| (m / rows as f64) as f32).collect();
+    for _ in 0..n {
+        data.extend_from_slice(&mean);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn added_rows_are_the_mean_row() {
+        let mut d = vec![1.0, 2.0, 3.0, 6.0];
+        super::append_mean_rows(&mut d, 2, 2);
+        assert_eq!(d, vec![1.0, 2.0, 3.0, 6.0, 2.0, 4.0, 2.0, 4.0]);
+    }
 }

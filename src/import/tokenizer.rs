@@ -33,7 +33,10 @@ pub fn from_gguf(g: &GgufFile) -> Result<Tokenizer> {
         path: path.clone(),
         msg: format!("key {key}: {msg}"),
     };
-    for (key, want) in [("tokenizer.ggml.model", "gpt2"), ("tokenizer.ggml.pre", "smollm")] {
+    for (key, want) in [
+        ("tokenizer.ggml.model", "gpt2"),
+        ("tokenizer.ggml.pre", "smollm"),
+    ] {
         let got = g.string(key)?;
         if got != want {
             return Err(refuse(

@@ -537,9 +537,7 @@ fn write_weights(cfg: &Idefics3Config, path: &Path, spec: &ScaffoldSpec<'_>) -> 
     if scheme != InitScheme::Hf {
         metadata.insert("litevla.init".into(), scheme.name().into());
     }
-    if let Some(text) = spec.text {
-        metadata.insert("litevla.text_from".into(), text.source.clone());
-    }
+
     safetensors::tensor::serialize_to_file(tensors, Some(metadata), path).map_err(|e| {
         Error::Tensor {
             path: path.display().to_string(),
@@ -713,7 +711,11 @@ fn processor_config_json(cfg: &Idefics3Config) -> Value {
 /// With pretrained SmolLM2 text, `<|im_end|>` (id 2, how SmolLM2-Instruct ends a turn) stops too.
 fn generation_config_json(cfg: &Idefics3Config, pretrained: bool) -> Value {
     let eou = cfg.text_config.vocab_size - 1;
-    let eos = if pretrained { json!([eou, 2]) } else { json!(eou) };
+    let eos = if pretrained {
+        json!([eou, 2])
+    } else {
+        json!(eou)
+    };
     json!({
         "_from_model_config": true,
         "bos_token_id": 0,
@@ -778,16 +780,14 @@ pub fn write_scaffold_with(
 
 /// Pretrained text weights and their tokenizer, placed into a scaffold (see `crate::import`).
 pub struct PretrainedText {
-    /// HF name -> row-major values of the tensor's leading rows; rows beyond them (SmolVLM's
-    /// added tokens) keep the scaffold's seeded draw.
+    /// HF name -> row-major values of the tensor's leading rows (whole rows); rows beyond them
+    /// keep the scaffold's seeded draw.
     pub tensors: HashMap<String, Vec<f32>>,
     /// HF name -> the tensor whose values (drawn and given) it repeats: an untied lm_head
     /// filled from tied embeddings.
     pub copies: HashMap<String, String>,
     /// The full tokenizer, SmolVLM's added tokens included.
     pub tokenizer: tokenizers::Tokenizer,
-    /// Where the weights came from, recorded in the safetensors metadata.
-    pub source: String,
 }
 
 /// Everything that decides a scaffold's bytes.

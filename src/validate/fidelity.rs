@@ -101,7 +101,10 @@ pub fn measure(
     for (i, prompt) in prompts.iter().enumerate() {
         let tokens = base.tokenize(prompt);
         if tokens.is_empty() {
-            return Err(Error::Invalid(format!("prompt {} is empty once tokenized", i + 1)));
+            return Err(Error::Invalid(format!(
+                "prompt {} is empty once tokenized",
+                i + 1
+            )));
         }
         let ref_logits = base.logits(&tokens)?;
         for (c, s) in cands.iter().zip(sums.iter_mut()) {
@@ -194,6 +197,9 @@ mod tests {
         std::fs::write(&p, "# set\nfirst\\nline\n\nsecond\n").unwrap();
         assert_eq!(read_prompts(&p).unwrap(), vec!["first\nline", "second"]);
         std::fs::write(&p, "# only a comment\n").unwrap();
-        assert!(read_prompts(&p).unwrap_err().to_string().contains("no prompts"));
+        assert!(read_prompts(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("no prompts"));
     }
 }

@@ -2,6 +2,7 @@
 #![allow(dead_code)] // each test crate uses a different subset
 
 pub mod model;
+pub mod real_text;
 
 use image::{Rgb, RgbImage};
 use litevla::action::{Action, Interval};

@@ -29,6 +29,22 @@ pub fn tiny_with(tmp: &Path, dtype: WeightDtype) -> (PathBuf, LoadedModel) {
     (dir, lm)
 }
 
+/// Logits at every position of `ids` (with image features for its `<image>` slots): (seq, vocab).
+pub fn all_logits(lm: &LoadedModel, ids: &[u32], feats: Option<&Tensor>) -> Tensor {
+    let input = Tensor::new(ids, &Device::Cpu)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
+    let mut cache = lm.model.text.new_cache();
+    let h = lm
+        .model
+        .forward(&input, feats, &mut cache, Mode::Infer)
+        .unwrap()
+        .squeeze(0)
+        .unwrap();
+    lm.model.text.logits(&h).unwrap()
+}
+
 /// Logits at every position of fixture frame `name` (`square`, `wide`): (seq, vocab).
 pub fn frame_logits(lm: &LoadedModel, name: &str) -> Tensor {
     let r = load(&fixtures().join(format!("model/{name}.safetensors")));
