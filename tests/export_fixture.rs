@@ -127,14 +127,16 @@ fn compare(ours: &Path, want: &Json, differences: &mut Vec<String>) {
     }
 }
 
-/// Every difference from convert is one of [`EXPECTED_DIFFERENCES`].
-fn assert_only_expected(differences: &[String]) {
+/// Every difference from convert is one of [`EXPECTED_DIFFERENCES`] or `extra`.
+fn assert_only_expected(differences: &[String], extra: &[&str]) {
     let unexpected: Vec<&String> = differences
         .iter()
         .filter(|d| {
             !EXPECTED_DIFFERENCES
                 .iter()
-                .any(|(k, _)| d.contains(&format!(": {k}: ")))
+                .map(|(k, _)| *k)
+                .chain(extra.iter().copied())
+                .any(|k| d.contains(&format!(": {k}: ")))
         })
         .collect();
     assert!(
@@ -184,7 +186,7 @@ fn export_matches_stock_convert() {
             &mut differences,
         );
     }
-    assert_only_expected(&differences);
+    assert_only_expected(&differences, &[]);
     // Each listed difference is real (the list does not hide keys that now agree).
     for (k, _) in EXPECTED_DIFFERENCES {
         assert!(
@@ -223,7 +225,8 @@ fn real_text_export_matches_unpatched_stock_convert() {
     let r = export(&opts, &ProgressBar::hidden()).unwrap();
     let mut differences = Vec::new();
     compare(&r.text, &fixture["files"]["text-f32"], &mut differences);
-    assert_only_expected(&differences);
+    // convert also derives a basename from the folder name ("real-text" of real-text-256m).
+    assert_only_expected(&differences, &["general.basename"]);
 }
 
 fn tiny(dir: &Path) -> std::path::PathBuf {
