@@ -1,5 +1,7 @@
 //! LeRobot import against datasets written by HF `datasets` (tests/fixtures/make_lerobot.py).
 
+mod common;
+
 use indicatif::ProgressBar;
 use litevla::action::Interval;
 use litevla::data::lerobot::{import_lerobot, ImportOptions};
@@ -33,21 +35,35 @@ fn ffmpeg_present() -> bool {
         .output()
         .is_ok_and(|o| o.status.success());
     if !ok {
+        assert!(!common::ci(), "ffmpeg is not installed: .ci/run installs it");
         eprintln!("skipped: ffmpeg is not installed (video features need it)");
     }
     ok
 }
 
-/// The fixture's frames and actions (see make_lerobot.py: `colour`, `action`).
-fn verify(out: &Path, pixel_tolerance: i32) {
+/// The fixture's pixel (make_lerobot.py `pixel`): red and green gradients across and down,
+/// blue from the episode and frame, an off-centre yellow 4x4 square moving right 2 px a frame.
+fn want_pixel(ep: u32, k: u32, x: u32, y: u32) -> [i32; 3] {
+    let x0 = 2 + 2 * k;
+    if (x0..x0 + 4).contains(&x) && (2..6).contains(&y) {
+        return [255, 255, 0];
+    }
+    [16 * x as i32, 20 * y as i32, (40 + 60 * ep + 30 * k) as i32]
+}
+
+/// The fixture's frames and actions (see make_lerobot.py: `pixel`, `action`); returns the
+/// largest pixel difference seen.
+fn verify(out: &Path, pixel_tolerance: i32) -> i32 {
     let report = check(out, &ProgressBar::hidden());
     assert!(report.is_ok(), "{:#?}", report.problems);
     let ds = Dataset::open(out).unwrap();
     assert_eq!(ds.manifest().camera.width, 16);
+    assert_eq!(ds.manifest().camera.height, 12);
     assert_eq!(ds.manifest().fps, Some(10.0));
     let rows: Vec<_> = ds.rows(Split::All).unwrap().map(Result::unwrap).collect();
     assert_eq!(rows.len(), 7);
     let lengths = [3u64, 4];
+    let mut worst = 0;
     for row in &rows {
         let r = &row.record;
         let (ep, k) = (r.episode, r.step);
@@ -60,13 +76,16 @@ fn verify(out: &Path, pixel_tolerance: i32) {
         let task = ["drive to the red cube", "turn left"][ep as usize];
         assert_eq!(r.instruction, task);
         assert_eq!(r.done, Some(k + 1 == lengths[ep as usize]));
-        let want = [40 + 60 * ep as i32, 20 + 50 * k as i32, 200 - 40 * k as i32];
         let img = ds.load_image(row).unwrap();
-        for p in img.pixels() {
+        assert_eq!(img.dimensions(), (16, 12));
+        for (x, y, p) in img.enumerate_pixels() {
+            let want = want_pixel(ep as u32, k as u32, x, y);
             for c in 0..3 {
+                let d = (p[c] as i32 - want[c]).abs();
+                worst = worst.max(d);
                 assert!(
-                    (p[c] as i32 - want[c]).abs() <= pixel_tolerance,
-                    "episode {ep} frame {k}: {p:?} vs {want:?}"
+                    d <= pixel_tolerance,
+                    "episode {ep} frame {k} pixel ({x}, {y}): {p:?} vs {want:?}"
                 );
             }
         }
@@ -77,6 +96,7 @@ fn verify(out: &Path, pixel_tolerance: i32) {
         (lim[0].max - 0.4).abs() < 1e-6 && (lim[1].max - 0.5).abs() < 1e-6,
         "{lim:?}"
     );
+    worst
 }
 
 #[test]
@@ -84,14 +104,14 @@ fn imports_v21_images() {
     let t = tempfile::tempdir().unwrap();
     let s = import("v21_image", &options(), &t.path().join("out")).unwrap();
     assert_eq!((s.frames, s.episodes), (7, 2));
-    verify(&s.dir, 0);
+    assert_eq!(verify(&s.dir, 0), 0);
 }
 
 #[test]
 fn imports_v30_images() {
     let t = tempfile::tempdir().unwrap();
     let s = import("v30_image", &options(), &t.path().join("out")).unwrap();
-    verify(&s.dir, 0);
+    assert_eq!(verify(&s.dir, 0), 0);
 }
 
 #[test]
@@ -101,7 +121,8 @@ fn imports_v21_video() {
     }
     let t = tempfile::tempdir().unwrap();
     let s = import("v21_video", &options(), &t.path().join("out")).unwrap();
-    verify(&s.dir, 3);
+    let worst = verify(&s.dir, 3);
+    eprintln!("largest pixel difference after H.264 (qp 0, 4:4:4): {worst}");
 }
 
 #[test]
@@ -111,7 +132,8 @@ fn imports_v30_video() {
     }
     let t = tempfile::tempdir().unwrap();
     let s = import("v30_video", &options(), &t.path().join("out")).unwrap();
-    verify(&s.dir, 3);
+    let worst = verify(&s.dir, 3);
+    eprintln!("largest pixel difference after H.264 (qp 0, 4:4:4): {worst}");
 }
 
 #[test]

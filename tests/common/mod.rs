@@ -8,6 +8,11 @@ use litevla::action::{Action, Interval};
 use litevla::data::{Camera, DatasetWriter, Manifest, Record, WriterOptions};
 use std::path::{Path, PathBuf};
 
+/// Under CI (`CI=true`, as .ci/run runs): a missing tool or venv fails a test, never skips it.
+pub fn ci() -> bool {
+    std::env::var("CI").as_deref() == Ok("true")
+}
+
 pub const W: u32 = 8;
 pub const H: u32 = 6;
 
