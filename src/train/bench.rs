@@ -1,12 +1,12 @@
 //! `litevla bench-train`: the fine-tune step on one frame, timed, beside the same step in
 //! PyTorch + PEFT (scripts/bench_train_torch.py) on the same checkpoint, sequence, LoRA
-//! setting and thread count. The step is the trainer's own (`batch_loss`, backward, `clip`,
+//! setting and thread count. The step is the trainer's own (`accumulated_grads`, `clip`,
 //! AdamW) on cached frozen-vision features; the features are computed once, untimed, on both
 //! sides.
 
 use super::optim::AdamW;
 use super::recipe::Recipe;
-use super::trainer::{batch_loss, clip, Cached, Example};
+use super::trainer::{accumulated_grads, clip, Cached, Example};
 use crate::action::{Action, ActionContract, Interval};
 use crate::model::lora::{LoraAdapter, TargetModules};
 use crate::model::{ops, LoadedModel, Mode};
@@ -131,19 +131,9 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
         for i in 0..opts.warmup + opts.steps {
             adapter.train(i as u64);
             let t0 = Instant::now();
-            let loss = batch_loss(lm, &[&ex], Cached::Connector)?;
-            let grads = loss.backward()?;
-            let mut g: Vec<Tensor> = vars
-                .iter()
-                .map(|v| {
-                    grads.get(v.as_tensor()).cloned().ok_or_else(|| {
-                        Error::Invalid("bench-train: a LoRA parameter got no gradient".into())
-                    })
-                })
-                .collect::<Result<_>>()?;
+            let (mut g, loss) = accumulated_grads(lm, &vars, &[vec![&ex]], Cached::Connector)?;
             clip(&mut g, recipe.optimizer.max_grad_norm)?;
             opt.step(&vars, &g, recipe.optimizer.lr, &recipe.optimizer)?;
-            let loss = loss.to_scalar::<f32>()? as f64;
             let dt = t0.elapsed().as_secs_f64();
             if i == 0 {
                 first_loss = loss;

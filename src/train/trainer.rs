@@ -10,7 +10,7 @@ use crate::model::lora::LoraAdapter;
 use crate::model::smolvlm::{fill_slots, unique_tiles};
 use crate::model::{LoadedModel, Mode};
 use crate::{Error, Result};
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, Var};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -202,35 +202,21 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
         let lr = recipe.lr_at(step, total);
         // Dropout masks come from (seed, step), so a resumed run draws the same ones.
         adapter.train(mix(recipe.seed, step));
-        let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
-        let mut loss_sum = 0.0;
-        for micro in 0..recipe.train.grad_accum {
-            let batch: Vec<&Example> = (0..recipe.train.batch_size)
-                .map(|j| {
-                    let k = (step as usize * per_step) + micro * recipe.train.batch_size + j;
-                    &train[sample_index(recipe.seed, k, train.len())]
-                })
-                .collect();
-            let loss = batch_loss(&lm, &batch, level)?;
-            let scaled = (&loss / recipe.train.grad_accum as f64)?;
-            loss_sum += loss.to_scalar::<f32>()? as f64;
-            let grads = scaled.backward()?;
-            for (i, v) in vars.iter().enumerate() {
-                let g = grads
-                    .get(v.as_tensor())
-                    .cloned()
-                    .ok_or_else(|| Error::Invalid(format!("LoRA parameter {i} got no gradient")))?;
-                sums[i] = Some(match sums[i].take() {
-                    Some(s) => (s + g)?,
-                    None => g,
-                });
-            }
-        }
-        let mut grads: Vec<Tensor> = sums.into_iter().map(|g| g.expect("filled")).collect();
+        let micro: Vec<Vec<&Example>> = (0..recipe.train.grad_accum)
+            .map(|micro| {
+                (0..recipe.train.batch_size)
+                    .map(|j| {
+                        let k = (step as usize * per_step) + micro * recipe.train.batch_size + j;
+                        &train[sample_index(recipe.seed, k, train.len())]
+                    })
+                    .collect()
+            })
+            .collect();
+        let (mut grads, loss) = accumulated_grads(&lm, &vars, &micro, level)?;
         clip(&mut grads, recipe.optimizer.max_grad_norm)?;
         opt.step(&vars, &grads, lr, &recipe.optimizer)?;
         state.step += 1;
-        last_loss = loss_sum / recipe.train.grad_accum as f64;
+        last_loss = loss;
         state.losses.push((state.step, last_loss));
         let elapsed = t_train.elapsed().as_secs_f64();
         let fps = ((state.step - start_step) as usize * per_step) as f64 / elapsed.max(1e-9);
@@ -381,6 +367,38 @@ pub(crate) fn batch_loss(lm: &LoadedModel, batch: &[&Example], level: Cached) ->
     Ok((total.expect("non-empty batch") / batch.len() as f64)?)
 }
 
+/// Gradients of the mean of the micro-batches' mean losses, summed one backward pass per
+/// micro-batch (only one batch's graph alive at a time), and that mean loss. With equal batch
+/// sizes this is the gradient of one batch of all their frames (`grad_accum`).
+pub(crate) fn accumulated_grads(
+    lm: &LoadedModel,
+    vars: &[Var],
+    micro: &[Vec<&Example>],
+    level: Cached,
+) -> Result<(Vec<Tensor>, f64)> {
+    let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
+    let mut loss_sum = 0.0;
+    for batch in micro {
+        let loss = batch_loss(lm, batch, level)?;
+        loss_sum += loss.to_scalar::<f32>()? as f64;
+        let grads = (&loss / micro.len() as f64)?.backward()?;
+        for (i, v) in vars.iter().enumerate() {
+            let g = grads
+                .get(v.as_tensor())
+                .cloned()
+                .ok_or_else(|| Error::Invalid(format!("LoRA parameter {i} got no gradient")))?;
+            sums[i] = Some(match sums[i].take() {
+                Some(s) => (s + g)?,
+                None => g,
+            });
+        }
+    }
+    let grads = sums.into_iter().map(|g| g.expect("filled")).collect();
+    Ok((grads, loss_sum / micro.len() as f64))
+}
+
+/// Scales all gradients together so their global L2 norm is at most `max_norm` (0: off), as
+/// torch's `clip_grad_norm_` does.
 pub(crate) fn clip(grads: &mut [Tensor], max_norm: f64) -> Result<()> {
     if max_norm <= 0.0 {
         return Ok(());
@@ -610,4 +628,154 @@ fn loss_svg(losses: &[(u64, f64)]) -> String {
             points,
         }],
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::scaffold::{write_scaffold, Preset, WeightDtype};
+
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+    }
+
+    fn values(vars: &[Var]) -> Vec<Tensor> {
+        vars.iter().map(|v| v.as_tensor().copy().unwrap()).collect()
+    }
+
+    /// `grad_accum = 4` with batches of 4 is one batch of 16: the same loss, gradients and
+    /// AdamW step (the shipped 256M recipe accumulates 4).
+    #[test]
+    fn four_micro_batches_of_four_equal_one_batch_of_sixteen() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("tiny");
+        write_scaffold(
+            Preset::Tiny,
+            &dir,
+            0,
+            WeightDtype::F32,
+            &ProgressBar::hidden(),
+            false,
+        )
+        .unwrap();
+        let recipe = Recipe::parse(super::super::recipe::DEMO, "demo", &[]).unwrap();
+        let mut lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
+        let limits = [
+            crate::action::Interval::new(-0.5, 0.5),
+            crate::action::Interval::new(-1.0, 1.0),
+        ];
+        let contract = ActionContract::build(
+            lm.processor.tokenizer(),
+            &recipe.codec,
+            limits,
+            Some(limits),
+        )
+        .unwrap();
+        let codec = contract.codec().unwrap();
+        let tile = lm.processor.tile_size() as u32;
+        // 16 frames, 4 images x 4 actions, each with its own target tokens.
+        let examples: Vec<Example> = (0..16u32)
+            .map(|i| {
+                let img = image::RgbImage::from_fn(tile, tile, |x, y| {
+                    let k = i / 4;
+                    image::Rgb([(x * 7 + k * 60) as u8, (y * 5) as u8, (x ^ y) as u8])
+                });
+                let action = Action::from_array([0.06 * i as f32 - 0.45, 0.9 - 0.11 * i as f32]);
+                let enc = lm.processor.encode(&img, "drive to the red cube").unwrap();
+                let tiles = unique_tiles(&enc.pixels).unwrap();
+                let features = lm.model.image_features(&tiles, Mode::Infer).unwrap();
+                let target = codec.encode(action);
+                let n_prompt = enc.input_ids.len();
+                let mut ids = enc.input_ids;
+                ids.extend(&target);
+                Example {
+                    ids,
+                    n_prompt,
+                    n_target: target.len(),
+                    features,
+                    slots: enc.pixels.tensor.dim(0).unwrap(),
+                    action,
+                }
+            })
+            .collect();
+        let cfg = recipe.lora.config(dir.to_str().unwrap()).unwrap();
+        let adapter = LoraAdapter::init(&mut lm.model, cfg, 3).unwrap();
+        // B = 0 at init would leave every A gradient zero; make both factors matter.
+        for p in &adapter.params {
+            p.b.set(&p.b.randn_like(0.0, 0.02).unwrap()).unwrap();
+        }
+        let vars = adapter.vars();
+        let all: Vec<&Example> = examples.iter().collect();
+        let micro: Vec<Vec<&Example>> = all.chunks(4).map(<[_]>::to_vec).collect();
+        let (one, loss_one) =
+            accumulated_grads(&lm, &vars, &[all.clone()], Cached::Connector).unwrap();
+        let (four, loss_four) = accumulated_grads(&lm, &vars, &micro, Cached::Connector).unwrap();
+        assert!(
+            (loss_one - loss_four).abs() <= 1e-5 * loss_one,
+            "{loss_one} vs {loss_four}"
+        );
+        let scale = one.iter().map(max_abs).fold(0.0, f32::max);
+        assert!(scale > 1e-4, "no gradient to compare ({scale})");
+        for (i, (a, b)) in one.iter().zip(&four).enumerate() {
+            let d = crate::model::vision::max_abs_diff(a, b).unwrap();
+            assert!(
+                d <= 1e-5 * scale,
+                "parameter {i}: gradients differ by {d} (scale {scale})"
+            );
+        }
+        // The step, from an optimizer that has seen one earlier gradient (a first AdamW step
+        // is about lr * sign(g), blind to the gradient's size).
+        let start = values(&vars);
+        let step = |grads: &[Tensor]| {
+            for (v, t) in vars.iter().zip(&start) {
+                v.set(t).unwrap();
+            }
+            let mut opt = AdamW::new(&vars).unwrap();
+            let earlier: Vec<Tensor> = start
+                .iter()
+                .map(|t| (t.ones_like().unwrap() * 1e-3).unwrap())
+                .collect();
+            opt.step(&vars, &earlier, 1e-3, &recipe.optimizer).unwrap();
+            opt.step(&vars, grads, 1e-3, &recipe.optimizer).unwrap();
+            values(&vars)
+        };
+        let (after_one, after_four) = (step(&one), step(&four));
+        for (i, ((a, b), s)) in after_one.iter().zip(&after_four).zip(&start).enumerate() {
+            let moved = crate::model::vision::max_abs_diff(a, s).unwrap();
+            let d = crate::model::vision::max_abs_diff(a, b).unwrap();
+            assert!(
+                d <= 1e-3 * moved,
+                "parameter {i}: steps differ by {d} (moved {moved})"
+            );
+        }
+    }
+
+    #[test]
+    fn clip_scales_every_gradient_to_the_global_norm() {
+        let dev = Device::Cpu;
+        // Global L2 norm 13 (3, 4, 12).
+        let grads = || {
+            vec![
+                Tensor::new(&[3f32, 0.0], &dev).unwrap(),
+                Tensor::new(&[[4f32]], &dev).unwrap(),
+                Tensor::new(&[12f32], &dev).unwrap(),
+            ]
+        };
+        let flat = |g: &[Tensor]| -> Vec<f32> {
+            g.iter()
+                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let mut g = grads();
+        clip(&mut g, 6.5).unwrap();
+        for (got, want) in flat(&g).iter().zip([1.5, 0.0, 2.0, 6.0]) {
+            assert!((got - want).abs() < 1e-5, "{:?}", flat(&g));
+        }
+        // Under the limit, or with clipping off (0), nothing changes.
+        for max in [13.5, 0.0] {
+            let mut g = grads();
+            clip(&mut g, max).unwrap();
+            assert_eq!(flat(&g), [3.0, 0.0, 4.0, 12.0], "max_norm {max}");
+        }
+    }
 }
