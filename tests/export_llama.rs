@@ -87,15 +87,11 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
             .map(|r| r.ggml_type.clone())
             .collect()
     };
-    assert!(types(&|n| n.ends_with("ffn_down.weight"))
-        .iter()
-        .all(|t| t == "Q8_0"));
-    assert!(types(&|n| n.ends_with("attn_q.weight"))
-        .iter()
-        .all(|t| t == "Q4K"));
-    assert!(types(&|n| n.ends_with("_norm.weight"))
-        .iter()
-        .all(|t| t == "F32"));
+    // The tiny scaffold has 2 text layers: one of each projection per layer, two norms per
+    // layer plus the output norm. Exact lists, so a renamed tensor cannot pass as "none".
+    assert_eq!(types(&|n| n.ends_with("ffn_down.weight")), ["Q8_0"; 2]);
+    assert_eq!(types(&|n| n.ends_with("attn_q.weight")), ["Q4K"; 2]);
+    assert_eq!(types(&|n| n.ends_with("_norm.weight")), ["F32"; 2 * 2 + 1]);
 
     // candle reference.
     let candle = LoadedModel::load(model_dir.to_str().unwrap(), &Device::Cpu).unwrap();
