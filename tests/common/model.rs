@@ -77,19 +77,32 @@ pub fn set_b_pattern(adapter: &LoraAdapter, freq: f64, amplitude: f64) {
     }
 }
 
-/// The Python with torch, transformers and peft for the opt-in checks: `Some` only with
-/// `LITEVLA_PYTHON_TESTS=1` (`$LITEVLA_PYTHON`, else ~/.cache/litevla-py/bin/python).
+/// The Python with torch, transformers and peft for the reference checks: `Some` with
+/// `LITEVLA_PYTHON_TESTS=1` (`$LITEVLA_PYTHON`, else ~/.cache/litevla-py/bin/python), which
+/// .ci/run sets. Under CI a missing opt-in or interpreter fails the test instead of skipping.
 pub fn python() -> Option<String> {
     if std::env::var("LITEVLA_PYTHON_TESTS").as_deref() != Ok("1") {
+        assert!(
+            !super::ci(),
+            "CI=true without LITEVLA_PYTHON_TESTS=1: the torch/PEFT/transformers checks would be \
+             skipped (.ci/run makes ~/.cache/litevla-py and sets it)"
+        );
         eprintln!(
             "torch check skipped: set LITEVLA_PYTHON_TESTS=1 (needs torch, transformers, peft)"
         );
         return None;
     }
-    Some(std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
+    let py = std::env::var("LITEVLA_PYTHON").unwrap_or_else(|_| {
         format!(
             "{}/.cache/litevla-py/bin/python",
             std::env::var("HOME").unwrap()
         )
-    }))
+    });
+    assert!(
+        Path::new(&py).exists(),
+        "{py}: no reference venv; `python3 -m venv ~/.cache/litevla-py && \
+         ~/.cache/litevla-py/bin/pip install -r tests/fixtures/requirements-ci.txt`"
+    );
+    eprintln!("reference check with {py}");
+    Some(py)
 }
