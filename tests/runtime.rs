@@ -3,6 +3,8 @@
 //! prompts as candle does and its one-encode image path equals the full encode; `litevla bench`
 //! writes its report.
 
+mod common;
+
 use indicatif::ProgressBar;
 use litevla::action::{ActionContract, CodecKind, CodecRequest, Interval};
 use litevla::export::{export, ExportOptions, Quant};
@@ -172,9 +174,13 @@ fn llama_lays_out_the_prompt_as_candle_and_one_encode_equals_two() {
                 .count();
             assert_eq!(images, 2, "1x1 grid: tile + overview");
             // Bit-identical: the reused embedding is the very buffer a second encode writes.
+            let (ra, fa) = (reuse.image_encodes(), full.image_encodes());
             let a = reuse.prompt_logits(frame, instruction).unwrap();
             let b = full.prompt_logits(frame, instruction).unwrap();
             assert_eq!(a, b, "one encode fed twice == two encodes");
+            // And the reuse happened: one encode against two.
+            assert_eq!(reuse.image_encodes() - ra, 1, "encodes with reuse");
+            assert_eq!(full.image_encodes() - fa, 2, "encodes without reuse");
         }
     }
 }
@@ -340,5 +346,84 @@ fn bench_writes_the_report_for_both_engines() {
             .all(|p| p["median_ms"].is_null() && p["note"].is_string()));
         let plot = std::fs::read_to_string(&svg).unwrap();
         assert!(plot.starts_with("<svg") && plot.matches("<rect").count() > 1);
+    }
+}
+
+/// What tests/fixtures/bench/llama-mtmd-cli.log says, read off by hand: `prompt eval time` +
+/// `eval time` of llama_perf_context_print (see tests/fixtures/bench/README.md).
+const LOGGED_PROMPT_EVAL_MS: f64 = 45.51;
+const LOGGED_EVAL_MS: f64 = 1.04;
+
+fn bench_fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/bench")
+        .join(name)
+}
+
+#[test]
+fn the_stock_cli_log_parses_to_its_prompt_eval_plus_eval() {
+    let log = std::fs::read_to_string(bench_fixture("llama-mtmd-cli.log")).unwrap();
+    let ms = litevla::runtime::bench::parse_mtmd_cli_ms(&log);
+    assert_eq!(ms, Some(LOGGED_PROMPT_EVAL_MS + LOGGED_EVAL_MS));
+}
+
+/// `bench --peers` with both peers there: stock llama-mtmd-cli on the same pair (the real binary
+/// from LITEVLA_LLAMA_MTMD_CLI, else a replay of a log the real one wrote, which checks the
+/// files it is given), and HF transformers FP32 (scripts/bench_transformers.py, the reference
+/// venv) on the checkpoint the export manifest names.
+#[test]
+fn bench_peers_measure_stock_llama_mtmd_cli_and_transformers() {
+    let f = fixture();
+    let (contract, gguf) = &f.bins;
+    let real = std::env::var_os("LITEVLA_LLAMA_MTMD_CLI").map(PathBuf::from);
+    let cli = real
+        .clone()
+        .unwrap_or_else(|| bench_fixture("replay-llama-mtmd-cli.sh"));
+    let python = common::model::python();
+    let tmp = tempfile::tempdir().unwrap();
+    let json = tmp.path().join("report.json");
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"));
+    cmd.args(["bench", "--runs", "2", "--warmup", "1", "--threads", "2"])
+        .args(["--peers", "--peer-runs", "2"])
+        .arg("--model")
+        .arg(gguf)
+        .arg("--contract")
+        .arg(contract)
+        .arg("--llama-mtmd-cli")
+        .arg(&cli)
+        .arg("--json")
+        .arg(&json);
+    if let Some(py) = &python {
+        cmd.arg("--python").arg(py);
+    }
+    let out = cmd.output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let ours = r["end_to_end"]["p50_ms"].as_f64().unwrap();
+    let peers = r["peers"].as_array().unwrap();
+    let check = |p: &serde_json::Value, name: &str| -> f64 {
+        assert_eq!(p["name"], name);
+        let med = p["median_ms"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{name} not measured: {}", p["note"]));
+        assert_eq!(p["runs_ms"].as_array().unwrap().len(), 2, "{p}");
+        let ratio = p["ratio"].as_f64().unwrap();
+        assert!((ratio - ours / med).abs() <= 1e-9 * ratio, "{p}");
+        assert!(stdout.contains(&format!("peer {name}: median")), "{stdout}");
+        med
+    };
+    let mtmd = check(&peers[0], "llama-mtmd-cli");
+    if real.is_none() {
+        assert_eq!(mtmd, LOGGED_PROMPT_EVAL_MS + LOGGED_EVAL_MS);
+    }
+    if python.is_some() {
+        assert!(check(&peers[1], "transformers-fp32") > 0.0);
+        let note = peers[1]["note"].as_str().unwrap();
+        assert!(note.contains(f.checkpoint.to_str().unwrap()), "{note}");
     }
 }

@@ -196,6 +196,8 @@ pub struct LlamaPolicy {
     n_batch: i32,
     max_new_tokens: usize,
     reuse_tile_embedding: bool,
+    /// Vision encodes run so far: shows whether the tile embedding was reused.
+    image_encodes: u64,
     text_path: PathBuf,
 }
 
@@ -299,6 +301,7 @@ impl LlamaPolicy {
             n_batch: n_batch as i32,
             max_new_tokens,
             reuse_tile_embedding: opts.reuse_tile_embedding,
+            image_encodes: 0,
             text_path: text.to_path_buf(),
         };
         // mtmd does not expose the tile size; any size gives the same 1x1 layout.
@@ -310,6 +313,11 @@ impl LlamaPolicy {
 
     pub fn codec(&self) -> &dyn ActionCodec {
         self.codec.as_ref()
+    }
+
+    /// How many image chunks mtmd has encoded since `open` (two per frame without reuse).
+    pub fn image_encodes(&self) -> u64 {
+        self.image_encodes
     }
 
     fn tokenize(&self, frame: &image::RgbImage, instruction: &str) -> Result<(Chunks, Bitmap)> {
@@ -441,6 +449,7 @@ impl LlamaPolicy {
                             )));
                         }
                         embd = Some(sys::mtmd_get_output_embd(self.mtmd.0.as_ptr()));
+                        self.image_encodes += 1;
                     }
                     encode += t.elapsed();
                     let t = Instant::now();
