@@ -123,9 +123,16 @@ impl NodeProc {
     }
 
     fn sigterm(&self) {
+        self.signal("TERM");
+    }
+
+    fn signal(&self, name: &str) {
         let pid = self.pid().to_string();
-        let st = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
-        assert!(st.success(), "kill -TERM {pid}");
+        let st = Command::new("kill")
+            .args([&format!("-{name}"), &pid])
+            .status()
+            .unwrap();
+        assert!(st.success(), "kill -{name} {pid}");
     }
 
     /// Exit status and everything the node wrote to stderr.
@@ -160,6 +167,9 @@ fn node(model: &Path, domain: &str, stats: &Path, extra: &[&str]) -> NodeProc {
         .arg(stats)
         .args(extra)
         .env("ROS_DOMAIN_ID", domain)
+        // ggml's OpenMP threads spin at every barrier; on a loaded box that stalls the
+        // llama.cpp engine several-fold (docs/runtime.md).
+        .env("OMP_WAIT_POLICY", "PASSIVE")
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
@@ -199,6 +209,60 @@ struct Cmd {
     lx: f64,
     az: f64,
     other: f64,
+    /// TwistStamped only: header stamp (s) and frame_id.
+    stamp: Option<(f64, String)>,
+}
+
+/// The peer's log: commands, and events (phase starts by name, matched, kill, end) with times.
+fn read_log(log: &Path) -> (Vec<Cmd>, Vec<(String, f64)>) {
+    let mut cmds = vec![];
+    let mut events: Vec<(String, f64)> = vec![];
+    for line in std::fs::read_to_string(log).unwrap().lines() {
+        let j: serde_json::Value = serde_json::from_str(line).unwrap();
+        let t = j["t"].as_f64().unwrap();
+        match j.get("event").and_then(|e| e.as_str()) {
+            Some("phase") => events.push((j["name"].as_str().unwrap().into(), t)),
+            Some(e) => events.push((e.into(), t)),
+            None => cmds.push(Cmd {
+                t,
+                lx: j["lx"].as_f64().unwrap(),
+                az: j["az"].as_f64().unwrap(),
+                other: ["ly", "lz", "ax", "ay"]
+                    .iter()
+                    .map(|k| j[k].as_f64().unwrap().abs())
+                    .sum(),
+                stamp: j["stamp"]
+                    .as_f64()
+                    .map(|s| (s, j["frame_id"].as_str().unwrap().to_string())),
+            }),
+        }
+    }
+    (cmds, events)
+}
+
+/// Time of the `nth` event called `name`.
+fn at(events: &[(String, f64)], name: &str, nth: usize) -> f64 {
+    events
+        .iter()
+        .filter(|(n, _)| n == name)
+        .nth(nth)
+        .unwrap_or_else(|| panic!("no {name} #{nth} in the peer log"))
+        .1
+}
+
+/// Waits until the peer creates `marker` (its last phase is under way).
+fn wait_for(marker: &Path, peer: &mut std::process::Child) {
+    let t0 = Instant::now();
+    while !marker.exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "peer never reached the last phase"
+        );
+        if let Some(st) = peer.try_wait().unwrap() {
+            panic!("peer exited early: {st:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 #[test]
@@ -233,17 +297,7 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
         .spawn()
         .unwrap();
 
-    let t0 = Instant::now();
-    while !marker.exists() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "peer never reached the last phase"
-        );
-        if let Some(st) = peer.try_wait().unwrap() {
-            panic!("peer exited early: {st:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for(&marker, &mut peer);
     node.sigterm();
     let (status, stderr) = node.wait();
     assert!(status.success(), "node exit {status:?}\n{stderr}");
@@ -254,33 +308,8 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
         "periodic status line\n{stderr}"
     );
 
-    let mut cmds = vec![];
-    let mut events: Vec<(String, f64)> = vec![];
-    for line in std::fs::read_to_string(&log).unwrap().lines() {
-        let j: serde_json::Value = serde_json::from_str(line).unwrap();
-        let t = j["t"].as_f64().unwrap();
-        match j.get("event").and_then(|e| e.as_str()) {
-            Some("phase") => events.push((j["name"].as_str().unwrap().into(), t)),
-            Some(e) => events.push((e.into(), t)),
-            None => cmds.push(Cmd {
-                t,
-                lx: j["lx"].as_f64().unwrap(),
-                az: j["az"].as_f64().unwrap(),
-                other: ["ly", "lz", "ax", "ay"]
-                    .iter()
-                    .map(|k| j[k].as_f64().unwrap().abs())
-                    .sum(),
-            }),
-        }
-    }
-    let at = |name: &str, nth: usize| {
-        events
-            .iter()
-            .filter(|(n, _)| n == name)
-            .nth(nth)
-            .unwrap_or_else(|| panic!("{name}"))
-            .1
-    };
+    let (cmds, events) = read_log(&log);
+    let at = |name: &str, nth: usize| at(&events, name, nth);
     let (a1, b1, none1, a2, kill) = (
         at("a", 0),
         at("b", 0),
@@ -347,6 +376,117 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
         report["heartbeat_interval_p99_ms"],
         report["inference_hz"]
     );
+}
+
+/// The deploy path: the exported F32 GGUF pair (llama.cpp engine, the contract from the GGUF's
+/// metadata) publishing `TwistStamped`, stopped with SIGINT. The commands are the engine's
+/// answers for the frame shown, stamped with the wall clock and the default frame id, and the
+/// last ones are zeros.
+#[test]
+fn cyclone_peer_gets_stamped_commands_from_the_exported_gguf_and_zeros_on_sigint() {
+    let Some(py) = python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let (model, [(fa, _), (fb, _)]) = setup(tmp.path());
+    let export = litevla::export::export(
+        &litevla::export::ExportOptions {
+            model: model.clone(),
+            out_dir: tmp.path().join("export"),
+            name: Some("robot".into()),
+            quant: litevla::export::Quant::F32,
+            mmproj_quant: None,
+            overrides: vec![],
+            contract: None,
+            threads: 2,
+        },
+        &indicatif::ProgressBar::hidden(),
+    )
+    .unwrap();
+    // The answers of the engine the node runs, with the node's default engine options.
+    let mut llama = litevla::runtime::open_policy(&litevla::runtime::PolicySpec {
+        model: export.text.display().to_string(),
+        ..Default::default()
+    })
+    .unwrap();
+    let [act_a, act_b] = [&fa, &fb].map(|f| llama.act(f, INSTRUCTION).unwrap().action);
+    drop(llama);
+    for (name, f) in [("a", &fa), ("b", &fb)] {
+        std::fs::write(tmp.path().join(format!("{name}.rgb")), f.as_raw()).unwrap();
+    }
+    let domain = domain();
+    let stats = tmp.path().join("stats.json");
+    let log = tmp.path().join("peer.jsonl");
+    let marker = tmp.path().join("kill");
+    // A first llama.cpp answer can take over a second on a loaded machine: no inference
+    // timeout zeros in between (that safety path is the candle test's and the node's units').
+    let node = node(
+        &export.text,
+        &domain,
+        &stats,
+        &["--stamped", "--inference-timeout-s", "10"],
+    );
+    let mut peer = peer(&py, &domain, &log)
+        .arg("--stamped")
+        .arg(format!("--frame=a={}", tmp.path().join("a.rgb").display()))
+        .arg(format!("--frame=b={}", tmp.path().join("b.rgb").display()))
+        .args(["--width", &W.to_string(), "--height", &H.to_string()])
+        .args(["--phases", "a:4,b:4", "--rate", "30", "--tail", "1"])
+        .arg("--kill-marker")
+        .arg(&marker)
+        .args(["--kill-after", "3.5"])
+        .spawn()
+        .unwrap();
+    wait_for(&marker, &mut peer);
+    let wall = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    node.signal("INT");
+    let (status, stderr) = node.wait();
+    assert!(status.success(), "node exit {status:?}\n{stderr}");
+    assert!(peer.wait().unwrap().success());
+
+    let (cmds, events) = read_log(&log);
+    let (a1, b1, kill) = (
+        at(&events, "a", 0),
+        at(&events, "b", 0),
+        at(&events, "kill", 0),
+    );
+    assert!(cmds.len() > 300, "{} commands", cmds.len());
+    let mut last_stamp = 0.0;
+    for c in &cmds {
+        let (stamp, frame_id) = c.stamp.as_ref().expect("TwistStamped on the wire");
+        assert_eq!(frame_id, "base_link");
+        assert!(
+            *stamp >= last_stamp && (stamp - wall).abs() < 30.0,
+            "stamp {stamp}"
+        );
+        last_stamp = *stamp;
+    }
+    // Once the engine has answered the frame shown (the first load on a busy machine can take
+    // seconds), every command until the next phase is that answer.
+    for (from, to, want, what) in [(a1, b1, act_a, "frame a"), (b1, kill, act_b, "frame b")] {
+        let window: Vec<_> = cmds.iter().filter(|c| c.t >= from && c.t < to).collect();
+        let is_want = |c: &&Cmd| (c.lx as f32, c.az as f32) == (want.linear_x, want.angular_z);
+        let first = window
+            .iter()
+            .position(is_want)
+            .unwrap_or_else(|| panic!("{what}: the answer never arrived"));
+        let got = &window[first..];
+        assert!(
+            got.len() > 50,
+            "{what}: {} commands after the answer",
+            got.len()
+        );
+        assert!(got.iter().all(is_want), "{what}: {got:?}");
+    }
+    let last = cmds.last().unwrap();
+    assert!(
+        last.t > kill && last.lx == 0.0 && last.az == 0.0,
+        "{last:?}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    assert_eq!(report["ticks_by_state"]["Shutdown"], 5);
 }
 
 /// Measurement, not a check: a 640x480 rgb8 camera at 60 Hz for LITEVLA_FLOOD_S seconds
