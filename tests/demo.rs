@@ -258,7 +258,338 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     );
     assert_eq!(json(&report.join("report.json"))["verdict"]["pass"], false);
 
+    validate_flags_reach_the_gate(tmp.path(), &out);
+    sim_cli_reproduces_the_demo_expert_row(tmp.path(), &out);
     sensitivity_promotes_tensors_until_the_gate_passes(tmp.path(), &out);
+    // The checks below change the demo folder: they come last.
+    recorded_hashes_are_the_files(&out);
+    a_missing_output_reruns_only_its_stage(&out);
+    a_failing_gate_makes_the_demo_exit_1(&out);
+}
+
+/// sha256 of a file, or of a folder as the run manifest defines it (each file's path
+/// relative to the folder, then its bytes, in path order): computed here with sha2 directly.
+fn sha256(path: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    fn files(p: &Path, out: &mut Vec<std::path::PathBuf>) {
+        if p.is_file() {
+            out.push(p.to_path_buf());
+            return;
+        }
+        for e in std::fs::read_dir(p).unwrap() {
+            files(&e.unwrap().path(), out);
+        }
+    }
+    let mut all = Vec::new();
+    files(path, &mut all);
+    all.sort();
+    let mut h = Sha256::new();
+    for f in all {
+        h.update(f.strip_prefix(path).unwrap().to_string_lossy().as_bytes());
+        h.update(std::fs::read(&f).unwrap());
+    }
+    format!("{:x}", h.finalize())
+}
+
+/// Every hash in demo.json (each stage's inputs and outputs) and in each export manifest
+/// (its inputs, text GGUF and mmproj) is the sha256 of the file it names, as it is now.
+fn recorded_hashes_are_the_files(out: &Path) {
+    let m = json(&out.join("demo.json"));
+    let mut checked = 0;
+    for s in m["stages"].as_array().unwrap() {
+        for side in ["inputs", "outputs"] {
+            for (rel, h) in s[side].as_object().unwrap() {
+                assert_eq!(
+                    h.as_str().unwrap(),
+                    sha256(&out.join(rel)),
+                    "{} {side} {rel}",
+                    s["name"]
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(
+        checked >= 2 * m["stages"].as_array().unwrap().len(),
+        "{checked} hashes"
+    );
+    let manifests: Vec<_> = std::fs::read_dir(out.join("export"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".manifest.json"))
+        .collect();
+    assert_eq!(manifests.len(), 3, "one manifest per export: {manifests:?}");
+    for p in manifests {
+        let x = json(&p);
+        let mut digests: Vec<&serde_json::Value> = x["inputs"].as_array().unwrap().iter().collect();
+        digests.extend([&x["text"], &x["mmproj"]]);
+        assert!(
+            digests.len() >= 5,
+            "{}: config, weights, tokenizer, ...",
+            p.display()
+        );
+        for d in digests {
+            let file = Path::new(d["path"].as_str().unwrap());
+            assert_eq!(
+                d["sha256"].as_str().unwrap(),
+                sha256(file),
+                "{} in {}",
+                file.display(),
+                p.display()
+            );
+            assert_eq!(
+                d["bytes"].as_u64().unwrap(),
+                std::fs::metadata(file).unwrap().len()
+            );
+        }
+    }
+}
+
+/// Sets stage `name`'s recorded hash of output `rel` in demo.json to the file's current hash:
+/// as if that stage had produced the file as it is now.
+fn record_output(out: &Path, name: &str, rel: &str) {
+    let path = out.join("demo.json");
+    let mut m = json(&path);
+    let stage = m["stages"]
+        .as_array_mut()
+        .unwrap()
+        .iter_mut()
+        .find(|s| s["name"] == name)
+        .unwrap_or_else(|| panic!("no stage {name}"));
+    assert!(
+        stage["outputs"].get(rel).is_some(),
+        "{name} has no output {rel}"
+    );
+    stage["outputs"][rel] = sha256(&out.join(rel)).into();
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
+
+/// Names of the stages a `demo --quick` re-run ran (not skipped), in order.
+fn rerun(out: &Path, extra: &[&str]) -> (Vec<String>, serde_json::Value) {
+    let mut args = vec!["demo", "--quick", "--out", out.to_str().unwrap()];
+    args.extend(extra);
+    let run = litevla(&args);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let m = json(&out.join("demo.json"));
+    let ran = m["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["skipped"] == false)
+        .map(|s| s["name"].as_str().unwrap().to_string())
+        .collect();
+    (ran, m)
+}
+
+/// A stage's own output gone: that stage alone reruns and writes it again; every other stage
+/// is skipped.
+fn a_missing_output_reruns_only_its_stage(out: &Path) {
+    std::fs::remove_file(out.join("reports/bench.json")).unwrap();
+    let (ran, m) = rerun(out, &[]);
+    assert_eq!(ran, ["bench"]);
+    assert!(out.join("reports/bench.json").is_file());
+    let bench = m["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "bench")
+        .unwrap();
+    assert_eq!(
+        bench["outputs"]["reports/bench.json"].as_str().unwrap(),
+        sha256(&out.join("reports/bench.json"))
+    );
+}
+
+/// A gate verdict that fails (the Q8_0 report marked failed, recorded as that stage's output):
+/// the demo says so in demo.json and exits 1.
+fn a_failing_gate_makes_the_demo_exit_1(out: &Path) {
+    let rel = "reports/validate-q8_0/report.json";
+    let mut r = json(&out.join(rel));
+    assert_eq!(r["verdict"]["pass"], true);
+    r["verdict"]["pass"] = false.into();
+    std::fs::write(out.join(rel), serde_json::to_string_pretty(&r).unwrap()).unwrap();
+    record_output(out, "validate q8_0", rel);
+    let run = litevla(&["demo", "--quick", "--out", out.to_str().unwrap()]);
+    assert_eq!(
+        run.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let m = json(&out.join("demo.json"));
+    assert_eq!(m["verdict"], false);
+    assert!(m["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|s| s["skipped"] == true));
+}
+
+/// `litevla validate` with `args`, writing to `tmp/name`: exit code and report.json.
+fn validate_cli(tmp: &Path, name: &str, args: &[&str]) -> (Option<i32>, serde_json::Value) {
+    let report = tmp.join(name);
+    let mut all = vec!["validate", "--out", report.to_str().unwrap()];
+    all.extend(args);
+    let v = litevla(&all);
+    let r = json(&report.join("report.json"));
+    (v.status.code(), r)
+}
+
+/// validate's flags reach the gate: `--reference-adapter` (base + trained adapter is the
+/// merged model: full agreement), `--split` / `--stride` pick the frames (counted here from
+/// splits.json and frames.jsonl), and the threshold flags and file decide the verdict.
+fn validate_flags_reach_the_gate(tmp: &Path, out: &Path) {
+    let data = out.join("data/demo");
+    let (data_s, base, merged) = (
+        data.to_str().unwrap(),
+        out.join("checkpoints/tiny-base"),
+        out.join("checkpoints/demo-merged"),
+    );
+    // The adapter as shipped: its folder with the contract it trained with.
+    let adapter = tmp.join("adapter-with-contract");
+    std::fs::create_dir_all(&adapter).unwrap();
+    for e in std::fs::read_dir(out.join("checkpoints/demo/adapter")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), adapter.join(e.file_name())).unwrap();
+    }
+    std::fs::copy(
+        out.join("checkpoints/demo/contract.json"),
+        adapter.join("contract.json"),
+    )
+    .unwrap();
+    let splits = json(&data.join("splits.json"));
+    let train: Vec<u64> = splits["train"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_u64().unwrap())
+        .collect();
+    let n_train = std::fs::read_to_string(data.join("frames.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| {
+            let r: serde_json::Value = serde_json::from_str(l).unwrap();
+            train.contains(&r["episode"].as_u64().unwrap())
+        })
+        .count();
+    let stride = 25;
+    let pair = [
+        "--reference",
+        base.to_str().unwrap(),
+        "--candidate",
+        merged.to_str().unwrap(),
+        "--data",
+        data_s,
+        "--split",
+        "train",
+        "--stride",
+        "25",
+    ];
+    let with_adapter = [
+        &pair[..],
+        &["--reference-adapter", adapter.to_str().unwrap()],
+    ]
+    .concat();
+    let (code, r) = validate_cli(tmp, "report-adapter", &with_adapter);
+    assert_eq!(code, Some(0), "{r}");
+    assert_eq!(r["split"], "train");
+    assert_eq!(
+        r["frames"].as_u64(),
+        Some(n_train.div_ceil(stride) as u64),
+        "{n_train} train frames"
+    );
+    assert_eq!(r["drift"]["token_agreement"].as_f64(), Some(1.0));
+    // Without it the reference is the bare base, which has no action contract: could not run.
+    let (code, r) = validate_cli(tmp, "report-no-adapter", &pair);
+    assert_eq!(code, Some(2), "{r}");
+    assert!(r["error"].as_str().unwrap().contains("contract"), "{r}");
+
+    // The untrained candidate fails the default gate (above); loose thresholds pass it, from
+    // flags or from a file, and a flag overrides the file.
+    let bad = tmp.join("bad/untrained-q8_0.gguf");
+    let cand = [
+        "--reference",
+        merged.to_str().unwrap(),
+        "--candidate",
+        bad.to_str().unwrap(),
+        "--data",
+        data_s,
+        "--max-frames",
+        "10",
+    ];
+    let loose_flags = [
+        "--max-disagreement",
+        "1",
+        "--max-abs-error",
+        "linear_x=100",
+        "--max-abs-error",
+        "angular_z=100",
+    ];
+    let (code, r) = validate_cli(tmp, "report-strict", &cand);
+    assert_eq!(code, Some(1), "{r}");
+    let (code, r) = validate_cli(tmp, "report-loose", &[&cand[..], &loose_flags].concat());
+    assert_eq!(code, Some(0), "{r}");
+    assert_eq!(r["thresholds"]["max_disagreement"].as_f64(), Some(1.0));
+    assert_eq!(
+        r["thresholds"]["max_abs_error"]["angular_z"].as_f64(),
+        Some(100.0)
+    );
+    let file = tmp.join("loose.toml");
+    std::fs::write(
+        &file,
+        "max_disagreement = 1.0\nmax_extra_refusals = 1.0\n\n[max_abs_error]\nlinear_x = 100.0\nangular_z = 100.0\n",
+    )
+    .unwrap();
+    let from_file = [&cand[..], &["--thresholds", file.to_str().unwrap()]].concat();
+    let (code, r) = validate_cli(tmp, "report-file", &from_file);
+    assert_eq!(code, Some(0), "{r}");
+    let overridden = [&from_file[..], &["--max-disagreement", "0"]].concat();
+    let (code, r) = validate_cli(tmp, "report-override", &overridden);
+    assert_eq!(code, Some(1), "{r}");
+    assert_eq!(r["thresholds"]["max_disagreement"].as_f64(), Some(0.0));
+}
+
+/// `litevla sim` from the command line on the demo's world (`--data`), seed and episode count
+/// at 0 ms reproduces the demo's own expert row (the closed loop runs on simulated time).
+fn sim_cli_reproduces_the_demo_expert_row(tmp: &Path, out: &Path) {
+    let report = tmp.join("sim-cli");
+    let run = litevla(&[
+        "sim",
+        "--data",
+        out.join("data/demo").to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--latency-ms",
+        "0",
+        "--seed",
+        "1000",
+        "--out",
+        report.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let demo = json(&out.join("reports/sim/sim.json"));
+    let want = demo
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["policy"] == "expert" && r["latency_ms"] == 0)
+        .expect("the demo's expert row at 0 ms")
+        .clone();
+    let cli = json(&report.join("sim.json"));
+    let cli = cli.as_array().unwrap();
+    assert_eq!(cli.len(), 1, "{cli:?}");
+    assert_eq!(cli[0]["policy"], "expert");
+    assert_eq!(cli[0]["summary"], want["summary"]);
+    assert!(stdout.contains("| expert | 0 ms |"), "{stdout}");
 }
 
 fn export_tb(model: &str, out: &Path, args: &[&str]) {
@@ -362,11 +693,13 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
     // The written pair holds those types (read back with candle's GGUF reader).
     let text = sens.join("tb-q4_k_m.gguf");
     let mmproj = sens.join("mmproj-tb-q4_k_m.gguf");
+    let mut checked = 0;
     for f in [&text, &mmproj] {
         for (name, (ty, _)) in litevla::export::tensor_types(f).unwrap() {
             let Some(g) = groups.iter().find(|g| g["tensor"] == name.as_str()) else {
-                continue;
+                continue; // not a group of the sweep (norms, biases, ...)
             };
+            checked += 1;
             let exact = format!("^{}$=", regex::escape(&name));
             let want = if promoted.iter().any(|o| o.starts_with(&exact)) {
                 "q8_0"
@@ -376,6 +709,11 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
             assert_eq!(type_name(ty), Some(want), "{name} in {}", f.display());
         }
     }
+    assert_eq!(
+        checked,
+        groups.len(),
+        "every swept tensor is in the written pair"
+    );
     // The gate itself passes the recommended pair on the same frames.
     let report = tmp.join("report-mixed");
     let mut args = vec![
