@@ -96,19 +96,26 @@ fn bad_inputs_fail_before_training() {
     );
 }
 
-fn final_loss(dir: &Path) -> f64 {
+/// `metrics.jsonl`'s rows, one JSON value per line.
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-    let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
-    last["loss"].as_f64().unwrap()
+    text.lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn adapter_bytes(dir: &Path) -> Vec<u8> {
+    std::fs::read(dir.join("adapter/adapter_model.safetensors")).unwrap()
 }
 
 #[test]
-fn resume_after_kill_reaches_the_uninterrupted_final_loss() {
+fn resume_after_kill_continues_from_the_checkpoint_to_the_uninterrupted_result() {
     let s = setup(3);
     let extra = [
         "train.max_steps=12",
         "train.checkpoint_every=4",
         "train.eval_every=0",
+        "train.log_every=1",
         "train.batch_size=2",
         "lora.dropout=0.1",
     ];
@@ -126,7 +133,8 @@ fn resume_after_kill_reaches_the_uninterrupted_final_loss() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    let ck = s.root.join("killed/checkpoint-000004");
+    let killed = s.root.join("killed");
+    let ck = killed.join("checkpoint-000004");
     let t0 = std::time::Instant::now();
     while !ck.exists() {
         assert!(t0.elapsed().as_secs() < 300, "no checkpoint appeared");
@@ -138,24 +146,55 @@ fn resume_after_kill_reaches_the_uninterrupted_final_loss() {
     }
     child.kill().unwrap(); // SIGKILL on Unix: no cleanup runs.
     child.wait().unwrap();
-    assert!(!s.root.join("killed/checkpoint-000012").exists());
+    assert!(!killed.join("checkpoint-000012").exists());
+    // The newest checkpoint (the run may have passed step 4 before the kill landed).
+    let resumed_at: u64 = std::fs::read_dir(&killed)
+        .unwrap()
+        .filter_map(|e| {
+            let name = e.unwrap().file_name().into_string().unwrap();
+            name.strip_prefix("checkpoint-")?.parse().ok()
+        })
+        .max()
+        .unwrap();
+    assert!(resumed_at < 12, "the kill came after the last checkpoint");
+    let before = metrics(&killed);
+    assert!(before.len() as u64 >= resumed_at, "{before:?}");
+
     let out = std::process::Command::new(bin)
+        .args(["-v"])
         .args(&args)
         .arg("--resume")
         .output()
         .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    // It started at the checkpoint's step, not at 0.
+    let at = format!("checkpoint-{resumed_at:06} at step {resumed_at}");
     assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        stderr.contains(&at),
+        "no \"resumed from .. {at}\" in:\n{stderr}"
     );
-    let (a, b) = (
-        final_loss(&s.root.join("whole")),
-        final_loss(&s.root.join("killed")),
-    );
+    let after = metrics(&killed);
+    let steps: Vec<u64> = after.iter().map(|r| r["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, (1..=12).collect::<Vec<_>>(), "one row per step");
+    // The rows up to the checkpoint are the killed run's own (their frames/s is a timing, so a
+    // re-run of those steps could not reproduce them); rows after it are the resumed run's.
+    for (a, b) in before.iter().zip(&after).take(resumed_at as usize) {
+        assert_eq!(a, b, "a row before the kill changed");
+    }
+    // The resumed run reaches the uninterrupted run's losses and adapter, byte for byte:
+    // the checkpoint restored the LoRA factors, AdamW's moments and the step counter.
+    for (a, b) in metrics(&s.root.join("whole")).iter().zip(&after) {
+        let (la, lb) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
+        assert!(
+            (la - lb).abs() <= 1e-5 * la.abs(),
+            "step {}: uninterrupted {la} vs resumed {lb}",
+            a["step"]
+        );
+    }
     assert!(
-        (a - b).abs() <= 1e-5 * a.abs(),
-        "uninterrupted {a} vs resumed {b}"
+        adapter_bytes(&s.root.join("whole")) == adapter_bytes(&killed),
+        "the resumed adapter differs from the uninterrupted run's"
     );
 }
 
