@@ -35,7 +35,10 @@ fn ffmpeg_present() -> bool {
         .output()
         .is_ok_and(|o| o.status.success());
     if !ok {
-        assert!(!common::ci(), "ffmpeg is not installed: .ci/run installs it");
+        assert!(
+            !common::ci(),
+            "ffmpeg is not installed: .ci/run installs it"
+        );
         eprintln!("skipped: ffmpeg is not installed (video features need it)");
     }
     ok

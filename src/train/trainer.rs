@@ -708,7 +708,7 @@ mod tests {
         let all: Vec<&Example> = examples.iter().collect();
         let micro: Vec<Vec<&Example>> = all.chunks(4).map(<[_]>::to_vec).collect();
         let (one, loss_one) =
-            accumulated_grads(&lm, &vars, &[all.clone()], Cached::Connector).unwrap();
+            accumulated_grads(&lm, &vars, std::slice::from_ref(&all), Cached::Connector).unwrap();
         let (four, loss_four) = accumulated_grads(&lm, &vars, &micro, Cached::Connector).unwrap();
         assert!(
             (loss_one - loss_four).abs() <= 1e-5 * loss_one,
