@@ -198,9 +198,10 @@ fn peer(py: &Path, domain: &str, log: &Path) -> Command {
     c
 }
 
-fn domain() -> String {
-    // Own domain per process: parallel CI runs on one machine must not hear each other.
-    (std::process::id() % 200 + 20).to_string()
+fn domain(test: u32) -> String {
+    // Own domain per process and per test: parallel CI runs on one machine, and the tests of
+    // one process running in parallel, must not hear each other.
+    (std::process::id() % 100 * 2 + 20 + test).to_string()
 }
 
 #[derive(Debug)]
@@ -250,6 +251,20 @@ fn at(events: &[(String, f64)], name: &str, nth: usize) -> f64 {
         .1
 }
 
+/// The node stopped on a signal sent after `kill`: the last command the peer got is zero, and
+/// the node's stats (returned) count its 5 shutdown zeros.
+fn zeros_after_the_signal(cmds: &[Cmd], kill: f64, stats: &Path) -> serde_json::Value {
+    let last = cmds.last().unwrap();
+    assert!(
+        last.t > kill && last.lx == 0.0 && last.az == 0.0,
+        "{last:?}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(stats).unwrap()).unwrap();
+    assert_eq!(report["ticks_by_state"]["Shutdown"], 5);
+    report
+}
+
 /// Waits until the peer creates `marker` (its last phase is under way).
 fn wait_for(marker: &Path, peer: &mut std::process::Child) {
     let t0 = Instant::now();
@@ -273,7 +288,7 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
     for (name, f) in [("a", &fa), ("b", &fb)] {
         std::fs::write(tmp.path().join(format!("{name}.rgb")), f.as_raw()).unwrap();
     }
-    let domain = domain();
+    let domain = domain(0);
     let stats = tmp.path().join("stats.json");
     let log = tmp.path().join("peer.jsonl");
     let marker = tmp.path().join("kill");
@@ -360,15 +375,7 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
     );
 
     // SIGTERM while frames still arrive: the last commands are zeros.
-    let last = cmds.last().unwrap();
-    assert!(
-        last.t > kill && last.lx == 0.0 && last.az == 0.0,
-        "{last:?}"
-    );
-
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
-    assert_eq!(report["ticks_by_state"]["Shutdown"], 5);
+    let report = zeros_after_the_signal(&cmds, kill, &stats);
     assert!(report["inferences"].as_u64().unwrap() > 10, "{report}");
     eprintln!(
         "heartbeat {rate:.1} Hz at the peer; node: interval p50 {} ms p99 {} ms, inference {} Hz",
@@ -412,7 +419,7 @@ fn cyclone_peer_gets_stamped_commands_from_the_exported_gguf_and_zeros_on_sigint
     for (name, f) in [("a", &fa), ("b", &fb)] {
         std::fs::write(tmp.path().join(format!("{name}.rgb")), f.as_raw()).unwrap();
     }
-    let domain = domain();
+    let domain = domain(1);
     let stats = tmp.path().join("stats.json");
     let log = tmp.path().join("peer.jsonl");
     let marker = tmp.path().join("kill");
@@ -479,14 +486,7 @@ fn cyclone_peer_gets_stamped_commands_from_the_exported_gguf_and_zeros_on_sigint
         );
         assert!(got.iter().all(is_want), "{what}: {got:?}");
     }
-    let last = cmds.last().unwrap();
-    assert!(
-        last.t > kill && last.lx == 0.0 && last.az == 0.0,
-        "{last:?}"
-    );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
-    assert_eq!(report["ticks_by_state"]["Shutdown"], 5);
+    zeros_after_the_signal(&cmds, kill, &stats);
 }
 
 /// Measurement, not a check: a 640x480 rgb8 camera at 60 Hz for LITEVLA_FLOOD_S seconds
@@ -500,7 +500,7 @@ fn flood() {
     let tmp = tempfile::tempdir().unwrap();
     let (model, _) = setup(tmp.path());
     let (domain, stats, log) = (
-        domain(),
+        domain(0),
         tmp.path().join("stats.json"),
         tmp.path().join("peer.jsonl"),
     );
