@@ -530,4 +530,16 @@ pub(crate) mod tests {
             "{r}"
         );
     }
+
+    /// The committed fuzz seeds (`fuzz/seeds/action_contract`) stay valid contracts.
+    #[test]
+    fn fuzz_seeds_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/action_contract");
+        let files: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+        assert!(files.len() >= 3, "{}", dir.display());
+        for f in files {
+            let c = ActionContract::load(&f.unwrap().path()).unwrap();
+            c.codec().unwrap();
+        }
+    }
 }

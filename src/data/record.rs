@@ -62,7 +62,7 @@ pub struct Row {
 
 /// The JSON shape of a line, for writing.
 #[derive(Serialize)]
-pub(crate) struct LineOut<'a> {
+pub struct LineOut<'a> {
     pub episode: u64,
     pub step: u64,
     pub image: &'a str,
@@ -176,7 +176,7 @@ fn take_action(o: &Map<String, Value>, p: &mut Vec<ProblemKind>) -> Option<Actio
 /// A line that did not parse: its problems, and where it sits (episode, step, done) when that
 /// much could be read, so order checks go on without a cascade of follow-up errors.
 #[derive(Debug, Clone, PartialEq)]
-pub(crate) struct LineError {
+pub struct LineError {
     pub problems: Vec<ProblemKind>,
     pub position: Option<(u64, u64, Option<bool>)>,
 }
@@ -191,7 +191,8 @@ fn position(o: &Map<String, Value>) -> Option<(u64, u64, Option<bool>)> {
 }
 
 /// Parses one line. `limits` enables the range check (absent when the manifest is unusable).
-pub(crate) fn parse_line(
+/// Public for the fuzz target (`fuzz/fuzz_targets/dataset_row.rs`).
+pub fn parse_line(
     text: &str,
     line: usize,
     limits: Option<&[Interval; DIMS]>,
@@ -474,5 +475,27 @@ mod tests {
             t.observe(7, &rec(0, 5, None)),
             Some(ProblemKind::EpisodeNotContiguous(0))
         );
+    }
+
+    /// The committed fuzz seeds (`fuzz/seeds/dataset_row`) parse, but for the NaN one, which
+    /// is reported with its position.
+    #[test]
+    fn fuzz_seeds_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/dataset_row");
+        let mut n = 0;
+        for f in std::fs::read_dir(&dir).unwrap() {
+            let path = f.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap();
+            let got = parse_line(&text, 1, Some(&limits()));
+            if path.ends_with("nan.json") {
+                let e = got.unwrap_err();
+                assert_eq!(e.problems, vec![ProblemKind::NonFiniteLiteral]);
+                assert_eq!(e.position, Some((1, 2, None)));
+            } else {
+                got.unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 3, "{}", dir.display());
     }
 }

@@ -17,7 +17,7 @@ use gguf::{StoreType, TensorHeader};
 use indicatif::ProgressBar;
 use llama_cpp_sys_2 as sys;
 use names::{Part, Transform};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -26,7 +26,9 @@ use std::time::Instant;
 pub use quantize::{read_overrides, TensorOverride};
 
 /// Output type of a file (`--quant`, `--mmproj-quant`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, Serialize, Deserialize,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Quant {
     F32,
@@ -79,14 +81,14 @@ pub struct ExportOptions {
     pub threads: i32,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FileDigest {
     pub path: String,
     pub bytes: u64,
     pub sha256: String,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TensorRow {
     pub name: String,
     /// GGUF `ne` order (fastest dim first), as llama.cpp prints it.
@@ -94,7 +96,7 @@ pub struct TensorRow {
     pub ggml_type: String,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct OutputFile {
     #[serde(flatten)]
     pub digest: FileDigest,
@@ -102,7 +104,7 @@ pub struct OutputFile {
     pub tensors: Vec<TensorRow>,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Manifest {
     pub tool: String,
     pub llama_cpp: String,
@@ -113,6 +115,19 @@ pub struct Manifest {
     pub overrides: Vec<String>,
     pub contract: Option<String>,
     pub seconds: f64,
+}
+
+impl Manifest {
+    /// Reads a manifest `litevla export` wrote; `origin` names it in errors. The embedded
+    /// action contract, when there is one, must be a valid contract too.
+    pub fn from_json(text: &str, origin: &str) -> Result<Self> {
+        let m: Manifest = serde_json::from_str(text)
+            .map_err(|e| Error::Invalid(format!("{origin}: not an export manifest: {e}")))?;
+        if let Some(c) = &m.contract {
+            ActionContract::from_json(c, &format!("{origin}: contract"))?;
+        }
+        Ok(m)
+    }
 }
 
 pub struct ExportReport {
@@ -166,15 +181,38 @@ fn sha256_file(path: &Path) -> Result<FileDigest> {
 
 fn read_content(path: &Path) -> Result<Content> {
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    Content::read(&mut f).map_err(|e| Error::Weights {
-        path: path.display().to_string(),
-        msg: e.to_string(),
-    })
+    read_gguf(&mut f, &path.display().to_string())
+}
+
+/// A GGUF header (metadata and tensor table) through candle's reader; `origin` names the
+/// file in errors.
+pub fn read_gguf<R: std::io::Read + std::io::Seek>(r: &mut R, origin: &str) -> Result<Content> {
+    let bad = |msg: String| Error::Weights {
+        path: origin.to_string(),
+        msg,
+    };
+    // candle 0.11.1 panics on some malformed headers (`general.alignment` = 0 divides by zero;
+    // upstream fix pending, huggingface/candle PR 3876): a bad file is an error, not a crash.
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Content::read(r))) {
+        Ok(read) => read.map_err(|e| bad(e.to_string())),
+        Err(panic) => {
+            let why = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            Err(bad(format!("malformed GGUF header (candle's reader: {why})")))
+        }
+    }
 }
 
 /// The tensor table of a GGUF file, read back with candle's reader.
 pub fn tensor_table(path: &Path) -> Result<Vec<TensorRow>> {
-    let c = read_content(path)?;
+    Ok(tensor_rows(&read_content(path)?))
+}
+
+/// The tensor table of a GGUF header, sorted by name.
+pub fn tensor_rows(c: &Content) -> Vec<TensorRow> {
     let mut rows: Vec<TensorRow> = c
         .tensor_infos
         .iter()
@@ -185,7 +223,7 @@ pub fn tensor_table(path: &Path) -> Result<Vec<TensorRow>> {
         })
         .collect();
     rows.sort_by(|a, b| a.name.cmp(&b.name));
-    Ok(rows)
+    rows
 }
 
 /// Each tensor's stored type and number of dimensions, by name.
@@ -486,5 +524,39 @@ mod tests {
             store_for(Part::Text, "x", "token_embd.weight", 2, Quant::Q4KM),
             StoreType::F32
         );
+    }
+
+    /// Found by the gguf_metadata fuzz target: `general.alignment` = 0 made candle divide by
+    /// zero. 57 bytes: GGUF v3, no tensors, that one key.
+    #[test]
+    fn zero_alignment_is_an_error_naming_the_file() {
+        let mut b = b"GGUF".to_vec();
+        b.extend(3u32.to_le_bytes());
+        b.extend(0u64.to_le_bytes());
+        b.extend(1u64.to_le_bytes());
+        b.extend(17u64.to_le_bytes());
+        b.extend(b"general.alignment");
+        b.extend(4u32.to_le_bytes()); // GGUF_TYPE_UINT32
+        b.extend(0u32.to_le_bytes());
+        assert_eq!(b.len(), 57);
+        let e = read_gguf(&mut std::io::Cursor::new(b), "bad.gguf").unwrap_err();
+        assert!(e.to_string().contains("bad.gguf"), "{e}");
+    }
+
+    /// The committed fuzz seeds stay readable: manifests load, and candle reads the GGUF
+    /// files gguf-py wrote (`fuzz/seeds/make_gguf_seeds.py`), the text one with its contract.
+    #[test]
+    fn fuzz_seeds_load() {
+        let seeds = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds");
+        for name in ["with_contract.json", "no_contract.json"] {
+            let path = seeds.join("export_manifest").join(name);
+            let m = Manifest::from_json(&std::fs::read_to_string(&path).unwrap(), name).unwrap();
+            assert_eq!(m.contract.is_some(), name == "with_contract.json");
+        }
+        let c = read_content(&seeds.join("gguf_metadata/text.gguf")).unwrap();
+        assert_eq!(tensor_rows(&c).len(), 3);
+        let json = c.metadata[crate::runtime::llama::CONTRACT_KEY].to_string().unwrap();
+        ActionContract::from_json(json, "text.gguf").unwrap();
+        read_content(&seeds.join("gguf_metadata/mmproj.gguf")).unwrap();
     }
 }
