@@ -349,14 +349,18 @@ fn cyclone_peer_sees_heartbeat_policy_commands_and_safety_zeros() {
     );
 }
 
-/// Measurement, not a check: a 640x480 rgb8 camera at 60 Hz for LITEVLA_FLOOD_S seconds
-/// (default 60). Prints the node's RSS each second, its heartbeat jitter and the peer-side
-/// intervals. Run: `cargo test --release --test ros_interop -- --ignored --nocapture flood`.
+/// Measurement, not a check: a 640x480 rgb8 camera at LITEVLA_FLOOD_HZ (default 60) for
+/// LITEVLA_FLOOD_S seconds (default 60). Prints the arrival rate (frames the node received over
+/// frames the peer wrote), the node's RSS each second, its heartbeat jitter, the peer-side
+/// intervals and the kernel's UDP receive-buffer drops during the run (host-wide counter).
+/// Run: `cargo test --release --test ros_interop -- --ignored --nocapture flood`.
 #[test]
 #[ignore]
 fn flood() {
     let Some(py) = python() else { return };
     let secs: f64 = std::env::var("LITEVLA_FLOOD_S").map_or(60.0, |s| s.parse().unwrap());
+    let hz = std::env::var("LITEVLA_FLOOD_HZ").unwrap_or_else(|_| "60".into());
+    let drops0 = udp_rcvbuf_errors();
     let tmp = tempfile::tempdir().unwrap();
     let (model, _) = setup(tmp.path());
     let (domain, stats, log) = (
@@ -373,7 +377,7 @@ fn flood() {
             "--height",
             "480",
             "--rate",
-            "60",
+            &hz,
         ])
         .arg(format!("--phases=a:{secs}"))
         .spawn()
@@ -401,13 +405,28 @@ fn flood() {
         "last status line: {}",
         status_lines.next_back().unwrap_or("")
     );
-    let mut t = vec![];
+    let drops = udp_rcvbuf_errors().zip(drops0).map(|(b, a)| b - a);
+    let (mut t, mut written) = (vec![], 0);
     for line in std::fs::read_to_string(&log).unwrap().lines() {
         let j: serde_json::Value = serde_json::from_str(line).unwrap();
-        if j.get("event").is_none() {
-            t.push(j["t"].as_f64().unwrap());
+        match j.get("event").and_then(|e| e.as_str()) {
+            None => t.push(j["t"].as_f64().unwrap()),
+            Some("end") => {
+                written = j["written"].as_u64().unwrap();
+                println!("peer: {j}");
+            }
+            Some(_) => {}
         }
     }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let received = report["frames_received"].as_u64().unwrap();
+    println!(
+        "arrival at {hz} Hz: {received} of {written} frames ({:.1} %), {:.1} Hz over {secs} s; \
+         UDP receive-buffer drops on the host: {drops:?}",
+        100.0 * received as f64 / written.max(1) as f64,
+        received as f64 / secs
+    );
     let mut iv: Vec<f64> = t.windows(2).map(|w| (w[1] - w[0]) * 1e3).collect();
     iv.sort_by(f64::total_cmp);
     let pct = |q: f64| iv[((q * iv.len() as f64).ceil() as usize).clamp(1, iv.len()) - 1];
@@ -418,5 +437,15 @@ fn flood() {
         pct(0.99),
         t.len()
     );
-    println!("node report: {}", std::fs::read_to_string(&stats).unwrap());
+    println!("node report: {report}");
+}
+
+/// `RcvbufErrors` of /proc/net/snmp's `Udp:` rows: datagrams the kernel dropped because a
+/// socket's receive buffer was full.
+fn udp_rcvbuf_errors() -> Option<u64> {
+    let snmp = std::fs::read_to_string("/proc/net/snmp").ok()?;
+    let mut rows = snmp.lines().filter(|l| l.starts_with("Udp:"));
+    let (names, values) = (rows.next()?, rows.next()?);
+    let i = names.split_whitespace().position(|n| n == "RcvbufErrors")?;
+    values.split_whitespace().nth(i)?.parse().ok()
 }
