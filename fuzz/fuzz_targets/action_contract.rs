@@ -16,7 +16,10 @@ fuzz_target!(|data: &[u8]| {
     assert!(c.diff(&back).is_empty(), "{:?}", c.diff(&back));
     let codec = c.codec().expect("a validated contract builds its codec");
     assert!(c.resolution().iter().all(|r| r.is_finite() && *r > 0.0));
-    assert!(!codec.allowed_next(&[]).is_empty(), "the mask allows a first token");
+    assert!(
+        !codec.allowed_next(&[]).is_empty(),
+        "the mask allows a first token"
+    );
     let [x, z] = [&c.limits[0], &c.limits[1]];
     for (lx, az) in [
         (x.min, z.min),

@@ -201,7 +201,9 @@ pub fn read_gguf<R: std::io::Read + std::io::Seek>(r: &mut R, origin: &str) -> R
                 .map(|s| s.to_string())
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_default();
-            Err(bad(format!("malformed GGUF header (candle's reader: {why})")))
+            Err(bad(format!(
+                "malformed GGUF header (candle's reader: {why})"
+            )))
         }
     }
 }
@@ -555,7 +557,9 @@ mod tests {
         }
         let c = read_content(&seeds.join("gguf_metadata/text.gguf")).unwrap();
         assert_eq!(tensor_rows(&c).len(), 3);
-        let json = c.metadata[crate::runtime::llama::CONTRACT_KEY].to_string().unwrap();
+        let json = c.metadata[crate::runtime::llama::CONTRACT_KEY]
+            .to_string()
+            .unwrap();
         ActionContract::from_json(json, "text.gguf").unwrap();
         read_content(&seeds.join("gguf_metadata/mmproj.gguf")).unwrap();
     }
