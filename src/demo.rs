@@ -2,6 +2,7 @@
 //! recorded with the hashes of what it consumed and produced, and skipped on a re-run when
 //! its inputs did not change.
 
+use crate::artifact::hash_path;
 use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
 use crate::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
@@ -103,41 +104,6 @@ pub struct TableRow {
     pub sim_success: Option<f64>,
     pub latency_ms: Option<f64>,
     pub bytes: Option<u64>,
-}
-
-/// sha256 of a file, or of a folder's files (relative path + content, in name order).
-pub fn hash_path(path: &Path) -> Result<String> {
-    let mut h = Sha256::new();
-    let mut files = Vec::new();
-    collect(path, path, &mut files)?;
-    for (rel, p) in files {
-        h.update(rel.as_bytes());
-        let mut f = std::fs::File::open(&p).map_err(|e| Error::io(&p, e))?;
-        std::io::copy(&mut f, &mut h).map_err(|e| Error::io(&p, e))?;
-    }
-    Ok(format!("{:x}", h.finalize()))
-}
-
-fn collect(root: &Path, p: &Path, out: &mut Vec<(String, PathBuf)>) -> Result<()> {
-    let meta = std::fs::metadata(p).map_err(|e| Error::io(p, e))?;
-    if meta.is_file() {
-        let rel = p
-            .strip_prefix(root)
-            .unwrap_or(p)
-            .to_string_lossy()
-            .into_owned();
-        out.push((rel, p.to_path_buf()));
-        return Ok(());
-    }
-    let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
-        .map_err(|e| Error::io(p, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .collect();
-    entries.sort();
-    for e in entries {
-        collect(root, &e, out)?;
-    }
-    Ok(())
 }
 
 struct Runner<'a> {

@@ -38,6 +38,9 @@ pub enum Error {
     /// The ROS 2 transport (DDS participant, topic, publisher).
     #[error("ROS: {0}")]
     Ros(String),
+    /// A file's bytes are not the ones a manifest or release record names.
+    #[error("{path}: {msg}")]
+    Integrity { path: String, msg: String },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }

@@ -145,6 +145,40 @@ impl Drop for StagedDir {
     }
 }
 
+/// Files written under temporary sibling names ([`StagedFiles::stage`]) and renamed to their
+/// final names only at [`StagedFiles::commit`], so a failed or killed run never leaves a
+/// partial file under a final name. Dropped without commit, the temporary files are removed.
+#[derive(Default)]
+pub struct StagedFiles {
+    /// (temporary, final), in commit order.
+    files: Vec<(PathBuf, PathBuf)>,
+}
+
+impl StagedFiles {
+    /// The temporary name to write `path` under.
+    pub fn stage(&mut self, path: &Path) -> PathBuf {
+        let tmp = temp_sibling(path);
+        self.files.push((tmp.clone(), path.to_path_buf()));
+        tmp
+    }
+
+    /// Renames every staged file to its final name, in the order they were staged.
+    pub fn commit(mut self) -> Result<()> {
+        for (tmp, path) in std::mem::take(&mut self.files) {
+            std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for StagedFiles {
+    fn drop(&mut self) {
+        for (tmp, _) in &self.files {
+            let _ = std::fs::remove_file(tmp);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -165,6 +199,24 @@ mod tests {
         let p = dir.path().join("missing-dir").join("a.json");
         let e = write_atomic(&p, b"x").unwrap_err().to_string();
         assert!(e.contains("missing-dir"), "{e}");
+    }
+
+    #[test]
+    fn staged_files_appear_only_at_commit() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        let mut s = StagedFiles::default();
+        std::fs::write(s.stage(&a), b"1").unwrap();
+        drop(s);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        let mut s = StagedFiles::default();
+        std::fs::write(s.stage(&a), b"1").unwrap();
+        std::fs::write(s.stage(&b), b"2").unwrap();
+        assert!(!a.exists() && !b.exists());
+        s.commit().unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), b"1");
+        assert_eq!(std::fs::read(&b).unwrap(), b"2");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
     }
 
     #[test]

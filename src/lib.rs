@@ -2,6 +2,7 @@
 //! action drift, and run the policy on a robot.
 
 pub mod action;
+pub mod artifact;
 pub mod cli;
 pub mod data;
 pub mod demo;
@@ -11,6 +12,7 @@ pub mod fsutil;
 pub mod model;
 pub mod plot;
 pub mod policy;
+pub mod release;
 pub mod ros;
 pub mod runtime;
 pub mod sim;

@@ -90,9 +90,7 @@ fn progress_bar(what: &'static str) -> ProgressBar {
 
 /// The checkpoint the GGUF was exported from, per the manifest export wrote beside it.
 fn manifest_source(text: &Path) -> Option<String> {
-    crate::runtime::export_manifest(text)?["source"]
-        .as_str()
-        .map(String::from)
+    Some(crate::artifact::Manifest::beside(text).ok()??.1.source)
 }
 
 pub fn run(a: BenchArgs) -> Result<ExitCode> {

@@ -9,10 +9,12 @@ mod fine_tune;
 mod infer;
 mod merge;
 mod policy_args;
+mod release;
 mod run;
 mod scaffold;
 mod sim;
 mod validate;
+mod verify;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -56,6 +58,11 @@ pub enum Command {
     /// The action-drift gate: reference vs candidate on held-out frames (exit 0 pass, 1 fail,
     /// 2 could not run).
     Validate(validate::ValidateArgs),
+    /// Check a release record: exit 0 only for a PASS whose hashes match the files (and,
+    /// with --public-key, whose signature is valid).
+    Verify(verify::VerifyArgs),
+    /// Release signing keys.
+    Release(release::ReleaseArgs),
     /// Median fine-tune step time and peak RSS (one frame, paper's LoRA) vs PyTorch + PEFT.
     BenchTrain(bench_train::BenchTrainArgs),
     /// The ROS 2 node: camera in, cmd_vel out at a steady heartbeat, zero on every fault.
@@ -89,6 +96,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),
         Command::Validate(a) => validate::run(a),
+        Command::Verify(a) => verify::run(a),
+        Command::Release(a) => release::run(a),
         Command::Bench(a) => bench::run(a),
         Command::BenchTrain(a) => bench_train::run(a),
         Command::Run(a) => run::run(*a),

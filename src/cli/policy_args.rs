@@ -1,6 +1,6 @@
 //! The flags every command that runs a policy shares: which policy, and how its engine runs.
 
-use crate::runtime::{EngineOptions, PolicySpec};
+use crate::runtime::{EngineOptions, PolicySpec, ReleaseGate};
 use std::path::PathBuf;
 
 /// One policy to load through [`crate::runtime::open_policy`].
@@ -21,6 +21,23 @@ pub struct PolicyArgs {
     pub contract: Option<PathBuf>,
     #[command(flatten)]
     pub engine: EngineArgs,
+    #[command(flatten)]
+    pub release: ReleaseArgs,
+}
+
+/// Which release record a GGUF pair must be covered by before it loads (see docs/runtime.md).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReleaseArgs {
+    /// Refuse to start unless this release.json is a PASS for the exact files loaded.
+    #[arg(long = "release", value_name = "FILE")]
+    pub record: Option<PathBuf>,
+    /// Refuse a GGUF without a PASS release record beside it (NAME-<quant>.release.json,
+    /// else release.json).
+    #[arg(long)]
+    pub require_release: bool,
+    /// Check the record's signature (FILE.sig) with this ed25519 public key (PEM).
+    #[arg(long)]
+    pub public_key: Option<PathBuf>,
 }
 
 impl PolicyArgs {
@@ -31,6 +48,11 @@ impl PolicyArgs {
             adapter: self.adapter.clone(),
             contract: self.contract.clone(),
             engine: self.engine.options(),
+            release: ReleaseGate {
+                record: self.release.record.clone(),
+                require: self.release.require_release,
+                public_key: self.release.public_key.clone(),
+            },
         }
     }
 }

@@ -4,7 +4,9 @@
 use super::policy_args::EngineArgs;
 use crate::data::{Dataset, Split};
 use crate::runtime::PolicySpec;
-use crate::validate::{frames, validate, write_report, Report, Specs, Thresholds, ValFrame};
+use crate::validate::{
+    frames, release_record, validate, write_report, Judged, Report, Specs, Thresholds, ValFrame,
+};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -65,10 +67,15 @@ pub struct ValidateArgs {
     /// Largest p99 error of one dimension, `DIM=VALUE` in its unit (repeatable).
     #[arg(long)]
     pub max_abs_error: Vec<String>,
-    /// Report folder (report.json, report.md, plots, worst frames); default
+    /// Report folder (report.json, report.md, plots, worst frames, and on every verdict
+    /// release.json, the record binding it to the candidate's bytes); default
     /// reports/validate, or reports/sensitivity with `--sensitivity`.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Sign release.json with this ed25519 private key (PKCS#8 PEM, e.g. from `litevla
+    /// release keygen`): writes release.json.sig.
+    #[arg(long, conflicts_with = "sensitivity")]
+    pub sign_key: Option<PathBuf>,
     #[command(flatten)]
     pub engine: EngineArgs,
 }
@@ -114,7 +121,7 @@ fn f32_path(a: &ValidateArgs) -> Option<PathBuf> {
     let cand = Path::new(a.candidate.as_deref()?);
     cand.extension()
         .filter(|e| e.eq_ignore_ascii_case("gguf"))?;
-    let base = crate::runtime::export_name(cand);
+    let base = crate::artifact::export_name(cand);
     let f = cand.with_file_name(format!("{base}-f32.gguf"));
     (f.is_file() && f != cand).then_some(f)
 }
@@ -129,13 +136,18 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
     let candidate = a.candidate.clone().expect("clap requires --candidate");
     let data = a.data.display().to_string();
     match gate(&a, &candidate, &t, split) {
-        Ok((report, decisions)) => {
+        Ok((report, decisions, record, key)) => {
             write_report(
                 &out,
                 &report,
                 Some((decisions.0.as_slice(), decisions.1.as_slice())),
             )?;
+            let (path, sig) = crate::release::write(&record, &out, key.as_ref())?;
             print_summary(&report, &out);
+            println!("release record: {}", path.display());
+            if let Some(s) = sig {
+                println!("signature: {}", s.display());
+            }
             Ok(if report.verdict.pass {
                 ExitCode::SUCCESS
             } else {
@@ -147,6 +159,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
             let report =
                 Report::could_not_run(&a.reference, &candidate, (&data, split), &t, msg.clone());
             write_report(&out, &report, None)?;
+            crate::release::clear(&out)?;
             eprintln!("error: validation could not run: {msg}");
             eprintln!("report: {}", out.join("report.md").display());
             Ok(ExitCode::from(2))
@@ -167,12 +180,21 @@ fn frames_and_bar(
     Ok((frames, bar))
 }
 
-fn gate(
-    a: &ValidateArgs,
-    candidate: &str,
-    t: &Thresholds,
-    split: Split,
-) -> anyhow::Result<(Report, crate::validate::Pair)> {
+/// A verdict: the report, both policies' decisions, the release record, the signing key.
+type Gated = (
+    Report,
+    crate::validate::Pair,
+    crate::release::ReleaseRecord,
+    Option<ed25519_dalek::SigningKey>,
+);
+
+fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyhow::Result<Gated> {
+    // A bad key fails before any frame is run.
+    let key = a
+        .sign_key
+        .as_deref()
+        .map(crate::release::sign::load_signing_key)
+        .transpose()?;
     let engine = a.engine.options();
     let spec = |model: String, adapter: Option<PathBuf>, mmproj: Option<PathBuf>| PolicySpec {
         model,
@@ -201,7 +223,14 @@ fn gate(
         &mut Default::default(),
     )?;
     bar.finish_and_clear();
-    Ok(out)
+    let judged = Judged {
+        frames: &frames,
+        data: &a.data,
+        stride: a.stride,
+        max_frames: a.max_frames,
+    };
+    let record = release_record(&out.0, &specs, &judged)?;
+    Ok((out.0, out.1, record, key))
 }
 
 fn print_summary(r: &Report, out: &Path) {

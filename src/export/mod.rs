@@ -17,35 +17,14 @@ use gguf::{StoreType, TensorHeader};
 use indicatif::ProgressBar;
 use llama_cpp_sys_2 as sys;
 use names::{Part, Transform};
-use serde::Serialize;
-use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+pub use crate::artifact::{FileDigest, Manifest, OutputFile, Quant, TensorRow};
 pub use quantize::{read_overrides, TensorOverride};
 
-/// Output type of a file (`--quant`, `--mmproj-quant`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Quant {
-    F32,
-    F16,
-    #[value(name = "q8_0")]
-    Q8_0,
-    #[value(name = "q4_k_m")]
-    Q4KM,
-}
-
 impl Quant {
-    pub fn suffix(self) -> &'static str {
-        match self {
-            Quant::F32 => "f32",
-            Quant::F16 => "f16",
-            Quant::Q8_0 => "q8_0",
-            Quant::Q4KM => "q4_k_m",
-        }
-    }
     /// What our writer stores: F16 directly, everything else as F32 (the quantizer's input).
     fn store(self) -> StoreType {
         if self == Quant::F16 {
@@ -79,42 +58,6 @@ pub struct ExportOptions {
     pub threads: i32,
 }
 
-#[derive(Debug, Clone, Serialize)]
-pub struct FileDigest {
-    pub path: String,
-    pub bytes: u64,
-    pub sha256: String,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct TensorRow {
-    pub name: String,
-    /// GGUF `ne` order (fastest dim first), as llama.cpp prints it.
-    pub ne: Vec<usize>,
-    pub ggml_type: String,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct OutputFile {
-    #[serde(flatten)]
-    pub digest: FileDigest,
-    pub quant: Quant,
-    pub tensors: Vec<TensorRow>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct Manifest {
-    pub tool: String,
-    pub llama_cpp: String,
-    pub source: String,
-    pub inputs: Vec<FileDigest>,
-    pub text: OutputFile,
-    pub mmproj: OutputFile,
-    pub overrides: Vec<String>,
-    pub contract: Option<String>,
-    pub seconds: f64,
-}
-
 pub struct ExportReport {
     pub text: PathBuf,
     pub mmproj: PathBuf,
@@ -141,27 +84,6 @@ fn store_for(part: Part, hf: &str, gguf: &str, ndims: usize, q: Quant) -> StoreT
     } else {
         q.store()
     }
-}
-
-fn sha256_file(path: &Path) -> Result<FileDigest> {
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut bytes = 0u64;
-    loop {
-        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
-        if n == 0 {
-            break;
-        }
-        bytes += n as u64;
-        h.update(&buf[..n]);
-    }
-    Ok(FileDigest {
-        path: path.display().to_string(),
-        bytes,
-        sha256: format!("{:x}", h.finalize()),
-    })
 }
 
 fn read_content(path: &Path) -> Result<Content> {
@@ -334,15 +256,25 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         progress.inc(1);
         Ok(p.header.store.encode(&v))
     };
+    // All three files are written under temporary names and renamed into place only once
+    // complete (the manifest hashing the finished files), so a killed export never leaves a
+    // partial file under a final name.
+    let manifest_path = crate::artifact::manifest_path(&text_path);
+    let mut staged = crate::fsutil::StagedFiles::default();
+    let (text_tmp, mm_tmp, manifest_tmp) = (
+        staged.stage(&text_path),
+        staged.stage(&mm_path),
+        staged.stage(&manifest_path),
+    );
     for (path, meta, plan, q) in [
-        (&text_path, &text_meta, &text_plan, opts.quant),
-        (&mm_path, &mm_meta, &mm_plan, mmproj_quant),
+        (&text_tmp, &text_meta, &text_plan, opts.quant),
+        (&mm_tmp, &mm_meta, &mm_plan, mmproj_quant),
     ] {
         let headers: Vec<TensorHeader> = plan.iter().map(|p| p.header.clone()).collect();
         match q.llama_ftype() {
             None => gguf::write_file(path, meta, &headers, |i| load(&plan[i]))?,
             Some(ftype) => {
-                let f32_path = crate::fsutil::temp_sibling(path).with_extension("f32.gguf");
+                let f32_path = path.with_extension("f32.gguf");
                 let r = gguf::write_file(&f32_path, meta, &headers, |i| load(&plan[i])).and_then(
                     |()| quantize::quantize(&f32_path, path, ftype, &opts.overrides, opts.threads),
                 );
@@ -352,25 +284,28 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         }
     }
 
-    let mut inputs = vec![sha256_file(&files.config)?];
+    let mut inputs = vec![FileDigest::of(&files.config)?];
     for w in &files.weights {
-        inputs.push(sha256_file(w)?);
+        inputs.push(FileDigest::of(w)?);
     }
     for f in [
         "tokenizer.json",
         "tokenizer_config.json",
         "preprocessor_config.json",
     ] {
-        inputs.push(sha256_file(&dir.join(f))?);
+        inputs.push(FileDigest::of(&dir.join(f))?);
     }
     if let Some(p) = &contract_path {
-        inputs.push(sha256_file(p)?);
+        inputs.push(FileDigest::of(p)?);
     }
-    let output = |path: &Path, quant: Quant| -> Result<OutputFile> {
+    let output = |tmp: &Path, path: &Path, quant: Quant| -> Result<OutputFile> {
         Ok(OutputFile {
-            digest: sha256_file(path)?,
+            digest: FileDigest {
+                path: path.display().to_string(),
+                ..FileDigest::of(tmp)?
+            },
             quant,
-            tensors: tensor_table(path)?,
+            tensors: tensor_table(tmp)?,
         })
     };
     let manifest = Manifest {
@@ -378,16 +313,16 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         llama_cpp: "llama-cpp-sys-2 0.1.161 (vendored llama.cpp, ggml 0.26.0)".into(),
         source: files.source.clone(),
         inputs,
-        text: output(&text_path, opts.quant)?,
-        mmproj: output(&mm_path, mmproj_quant)?,
+        text: output(&text_tmp, &text_path, opts.quant)?,
+        mmproj: output(&mm_tmp, &mm_path, mmproj_quant)?,
         overrides: opts.overrides.iter().map(TensorOverride::spec).collect(),
         contract: contract.map(|c| c.to_json()),
         seconds: t0.elapsed().as_secs_f64(),
     };
-    let manifest_path = crate::runtime::manifest_path(&text_path);
     let json = serde_json::to_string_pretty(&manifest)
         .map_err(|e| Error::Invalid(format!("manifest: {e}")))?;
-    crate::fsutil::write_atomic(&manifest_path, json.as_bytes())?;
+    crate::fsutil::write_atomic(&manifest_tmp, json.as_bytes())?;
+    staged.commit()?;
     Ok(ExportReport {
         text: text_path,
         mmproj: mm_path,

@@ -2,13 +2,15 @@
 //! benchmark. See docs/runtime.md.
 
 pub mod bench;
+pub mod integrity;
 pub mod llama;
 
+pub use integrity::ReleaseGate;
 pub use llama::{LayoutChunk, LlamaPolicy};
 
 use crate::action::contract::CONTRACT_FILE;
 use crate::action::ActionContract;
-use crate::export::Quant;
+use crate::artifact::{export_name, Manifest, Quant};
 use crate::model::lora::LoraAdapter;
 use crate::model::policy::CandlePolicy;
 use crate::model::LoadedModel;
@@ -87,6 +89,8 @@ pub struct PolicySpec {
     /// (llama.cpp). Given for a GGUF, the GGUF's contract must equal it.
     pub contract: Option<PathBuf>,
     pub engine: EngineOptions,
+    /// The release record a GGUF pair must be covered by (none by default).
+    pub release: ReleaseGate,
 }
 
 impl PolicySpec {
@@ -111,10 +115,11 @@ impl PolicySpec {
             return Ok(same);
         }
         // The pair export wrote together, wherever the files were copied to.
-        if let Some(file) = export_manifest(text).and_then(|m| {
-            let p = PathBuf::from(m["mmproj"]["path"].as_str()?);
-            Some(p.file_name()?.to_owned())
-        }) {
+        if let Some(file) = Manifest::beside(text)
+            .ok()
+            .flatten()
+            .and_then(|(_, m)| m.mmproj_file_name())
+        {
             let paired = text.with_file_name(file);
             if paired.is_file() {
                 return Ok(paired);
@@ -145,29 +150,9 @@ impl PolicySpec {
     }
 }
 
-/// Where `litevla export` writes the manifest of the text GGUF `text`: `NAME-<quant>.manifest.json`.
-pub fn manifest_path(text: &Path) -> PathBuf {
-    text.with_extension("manifest.json")
-}
-
-/// The export manifest beside the text GGUF `text`, when there is a readable one.
-pub fn export_manifest(text: &Path) -> Option<serde_json::Value> {
-    serde_json::from_str(&std::fs::read_to_string(manifest_path(text)).ok()?).ok()
-}
-
-/// `NAME` of an exported `NAME-<quant>.gguf` (the file stem when there is no quant suffix).
-pub fn export_name(text: &Path) -> String {
-    let file = text.file_name().unwrap_or_default().to_string_lossy();
-    let stem = file.strip_suffix(".gguf").unwrap_or(&file);
-    Quant::value_variants()
-        .iter()
-        .find_map(|q| stem.strip_suffix(&format!("-{}", q.suffix())))
-        .unwrap_or(stem)
-        .to_string()
-}
-
 /// The one loader: a `.gguf` model opens the llama.cpp engine, anything else the candle
-/// reference. Both check the action contract and the context budget before the first frame.
+/// reference. Both check the action contract and the context budget before the first frame;
+/// a GGUF pair's bytes are first checked against its export manifest and the release gate.
 pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
     let expected = spec
         .contract
@@ -181,13 +166,16 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
                 a.display()
             )));
         }
-        let policy = LlamaPolicy::open(
-            Path::new(&spec.model),
-            &spec.mmproj_path()?,
-            expected.as_ref(),
-            &spec.engine,
-        )?;
+        let (text, mmproj) = (Path::new(&spec.model), spec.mmproj_path()?);
+        integrity::check_pair(text, &mmproj, &spec.release)?;
+        let policy = LlamaPolicy::open(text, &mmproj, expected.as_ref(), &spec.engine)?;
         return Ok(Box::new(policy));
+    }
+    if spec.release.is_set() {
+        return Err(Error::Invalid(format!(
+            "{}: --release and --require-release check a GGUF pair, not a checkpoint",
+            spec.model
+        )));
     }
     // The GPU when built with `cuda` and one is present, else the CPU.
     let device = candle_core::Device::cuda_if_available(0)?;
@@ -254,8 +242,11 @@ mod tests {
         let err = spec("m-q4_k_m.gguf").mmproj_path().unwrap_err().to_string();
         assert!(err.contains("several"), "{err}");
         // The export manifest names the pair (a path from the machine that exported it).
-        let manifest = r#"{"mmproj": {"path": "/elsewhere/export/mmproj-m-f16.gguf"}}"#;
-        std::fs::write(dir.path().join("m-q4_k_m.manifest.json"), manifest).unwrap();
+        let text = dir.path().join("m-q4_k_m.gguf");
+        let mut m = crate::artifact::manifest::tests::manifest(&text, &text);
+        m.mmproj.digest.path = "/elsewhere/export/mmproj-m-f16.gguf".into();
+        let json = serde_json::to_vec(&m).unwrap();
+        std::fs::write(dir.path().join("m-q4_k_m.manifest.json"), json).unwrap();
         let got = spec("m-q4_k_m.gguf").mmproj_path().unwrap();
         assert_eq!(got, dir.path().join("mmproj-m-f16.gguf"));
         touch("mmproj-m-q4_k_m.gguf");

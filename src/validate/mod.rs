@@ -1,9 +1,11 @@
 //! The action-drift gate: run a reference and a candidate policy on the same held-out frames
 //! and measure how differently they drive, next to how well each drives, against thresholds.
 
+mod release;
 mod report;
 pub mod sensitivity;
 
+pub use release::{release_record, Judged};
 pub use report::write_report;
 
 use crate::action::{Action, ActionCodec, ActionContract, DIMS};
@@ -409,6 +411,9 @@ pub struct Report {
     pub split: String,
     pub frames: usize,
     pub thresholds: Thresholds,
+    /// sha256 of the action contract both policies use (its canonical JSON); none when
+    /// validation could not run.
+    pub contract_sha256: Option<String>,
     /// Reference against candidate: what the gate judges.
     pub drift: Drift,
     /// Stage attribution, when an F32 GGUF of the same model was given: reference against
@@ -442,6 +447,7 @@ impl Report {
             split: format!("{:?}", data.1).to_lowercase(),
             frames: 0,
             thresholds: thresholds.clone(),
+            contract_sha256: None,
             drift: Drift::default(),
             conversion: None,
             quantization: None,
@@ -558,6 +564,7 @@ pub fn validate(
         split: format!("{:?}", data.1).to_lowercase(),
         frames: frames.len(),
         thresholds: thresholds.clone(),
+        contract_sha256: Some(crate::artifact::sha256_hex(contract.to_json().as_bytes())),
         drift: d,
         conversion,
         quantization,

@@ -1,0 +1,100 @@
+//! `litevla verify --release FILE`: is this record a PASS, signed (when a key is given), and
+//! are these the files it judged?
+
+use super::{sign, ReleaseRecord};
+use crate::artifact::FileDigest;
+use crate::Result;
+use std::path::{Path, PathBuf};
+
+/// The files a record was checked against.
+#[derive(Debug, Clone)]
+pub struct Verified {
+    pub record: ReleaseRecord,
+    pub text: FileDigest,
+    pub mmproj: FileDigest,
+}
+
+/// The record at `path`, its signature checked with `public_key` when one is given, and its
+/// verdict a PASS; else an error naming the record or its signature file.
+pub fn load_checked(path: &Path, public_key: Option<&Path>) -> Result<ReleaseRecord> {
+    if let Some(k) = public_key {
+        sign::verify_file(path, &sign::load_verifying_key(k)?)?;
+    }
+    let record = ReleaseRecord::load(path)?;
+    record.ensure_pass(path)?;
+    Ok(record)
+}
+
+/// Where a recorded file is when not given: beside the record under its recorded name, else
+/// at the path it was validated under.
+fn resolve(record: &Path, recorded: &str) -> PathBuf {
+    let as_recorded = PathBuf::from(recorded);
+    if let (Some(dir), Some(name)) = (record.parent(), as_recorded.file_name()) {
+        let beside = dir.join(name);
+        if beside.is_file() {
+            return beside;
+        }
+    }
+    as_recorded
+}
+
+/// Checks the record at `path` (see [`load_checked`]) and that `text` and `mmproj` (default:
+/// resolved from the record; an mmproj not given sits beside a given `text` under its
+/// recorded name) are the bytes it judged.
+pub fn verify(
+    path: &Path,
+    text: Option<&Path>,
+    mmproj: Option<&Path>,
+    public_key: Option<&Path>,
+) -> Result<Verified> {
+    let record = load_checked(path, public_key)?;
+    let text = text.map_or_else(|| resolve(path, &record.text.path), Path::to_path_buf);
+    let mmproj = match (mmproj, Path::new(&record.mmproj.path).file_name()) {
+        (Some(m), _) => m.to_path_buf(),
+        (None, Some(name)) if text.with_file_name(name).is_file() => text.with_file_name(name),
+        (None, _) => resolve(path, &record.mmproj.path),
+    };
+    let (t, m) = (FileDigest::of(&text)?, FileDigest::of(&mmproj)?);
+    record.ensure_covers(path, &t, &m)?;
+    Ok(Verified {
+        record,
+        text: t,
+        mmproj: m,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::release::record::tests::sample;
+
+    #[test]
+    fn verifies_files_beside_the_record_or_given() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let (t, m) = (d.join("m-q4_k_m.gguf"), d.join("mmproj-m-f16.gguf"));
+        std::fs::write(&t, b"text").unwrap();
+        std::fs::write(&m, b"vision").unwrap();
+        let mut r = sample();
+        r.text = FileDigest::of(&t).unwrap();
+        r.mmproj = FileDigest::of(&m).unwrap();
+        // As validated from another folder: only the file names are found beside the record.
+        r.text.path = "export/m-q4_k_m.gguf".into();
+        r.mmproj.path = "export/mmproj-m-f16.gguf".into();
+        let rec = d.join("release.json");
+        r.save(&rec).unwrap();
+        verify(&rec, None, None, None).unwrap();
+        verify(&rec, Some(&t), None, None).unwrap();
+        let other = d.join("other.gguf");
+        std::fs::write(&other, b"texT").unwrap();
+        let e = verify(&rec, Some(&other), None, None).unwrap_err().to_string();
+        assert!(e.starts_with(&other.display().to_string()), "{e}");
+        // A missing signature is refused when a key is given.
+        let (k, p) = (d.join("k.pem"), d.join("k.pub.pem"));
+        sign::keygen(&k, &p).unwrap();
+        let e = verify(&rec, None, None, Some(&p)).unwrap_err().to_string();
+        assert!(e.contains("release.json.sig"), "{e}");
+        sign::sign_file(&rec, &sign::load_signing_key(&k).unwrap()).unwrap();
+        verify(&rec, None, None, Some(&p)).unwrap();
+    }
+}

@@ -1,0 +1,101 @@
+//! The release record of one validation: the verdict bound to the bytes it judged.
+
+use super::{Report, Specs, ValFrame};
+use crate::artifact::{hash_path, FileDigest};
+use crate::data::{FRAMES_FILE, MANIFEST_FILE, SPLITS_FILE};
+use crate::release::record::SCHEMA_VERSION;
+use crate::release::{
+    DataRef, Figures, ReferenceRef, ReleaseRecord, Verdict, record::ReferenceAdapter,
+};
+use crate::{Error, Result};
+use std::path::Path;
+
+/// What was judged besides the policies: the frames and how they were chosen.
+pub struct Judged<'a> {
+    pub frames: &'a [ValFrame],
+    pub data: &'a Path,
+    pub stride: usize,
+    pub max_frames: usize,
+}
+
+/// sha256 of a reference given as a path, or as a Hub id (its resolved snapshot folder).
+fn hash_model(model: &str) -> Result<String> {
+    let p = Path::new(model);
+    if p.exists() {
+        return hash_path(p);
+    }
+    hash_path(&crate::model::hub::resolve(model)?.dir)
+}
+
+/// The record of `report` (a verdict, not a could-not-run): the candidate pair's digests,
+/// the contract, thresholds, data and reference, and the headline figures.
+pub fn release_record(report: &Report, specs: &Specs, judged: &Judged) -> Result<ReleaseRecord> {
+    let text = Path::new(&specs.candidate.model);
+    let contract_sha256 = report.contract_sha256.clone().ok_or_else(|| {
+        Error::Invalid("a release record needs the action contract the gate used".into())
+    })?;
+    let mut listing = String::new();
+    for f in judged.frames {
+        let rel = f.image.strip_prefix(judged.data).unwrap_or(&f.image);
+        let sha = FileDigest::of(&f.image)?.sha256;
+        listing.push_str(&format!("{sha}  {}\n", rel.display()));
+    }
+    let files = [MANIFEST_FILE, SPLITS_FILE, FRAMES_FILE]
+        .iter()
+        .map(|f| Ok((f.to_string(), hash_path(&judged.data.join(f))?)))
+        .collect::<Result<_>>()?;
+    let per_dim = |v: fn(&super::DimDrift) -> f64| {
+        report
+            .drift
+            .dims
+            .iter()
+            .map(|d| (d.name.clone(), v(d)))
+            .collect()
+    };
+    let refusals = |i: usize| report.quality.get(i).map_or(0, |q| q.refusals);
+    let reference = &specs.reference;
+    Ok(ReleaseRecord {
+        schema_version: SCHEMA_VERSION,
+        tool: format!("litevla {}", env!("CARGO_PKG_VERSION")),
+        verdict: if report.verdict.pass {
+            Verdict::Pass
+        } else {
+            Verdict::Fail
+        },
+        failures: report.verdict.failures.clone(),
+        text: FileDigest::of(text)?,
+        mmproj: FileDigest::of(&specs.candidate.mmproj_path()?)?,
+        contract_sha256,
+        thresholds: serde_json::to_value(&report.thresholds).expect("thresholds serialize"),
+        data: DataRef {
+            path: judged.data.display().to_string(),
+            split: report.split.clone(),
+            stride: judged.stride,
+            max_frames: judged.max_frames,
+            frames: judged.frames.len(),
+            files,
+            frames_sha256: crate::artifact::sha256_hex(listing.as_bytes()),
+        },
+        reference: ReferenceRef {
+            path: reference.model.clone(),
+            sha256: hash_model(&reference.model)?,
+            adapter: reference
+                .adapter
+                .as_ref()
+                .map(|a| {
+                    Ok::<_, Error>(ReferenceAdapter {
+                        path: a.display().to_string(),
+                        sha256: hash_path(a)?,
+                    })
+                })
+                .transpose()?,
+        },
+        figures: Figures {
+            token_agreement: report.drift.token_agreement,
+            p99_abs: per_dim(|d| d.p99_abs),
+            max_abs: per_dim(|d| d.max_abs),
+            reference_refusals: refusals(0),
+            candidate_refusals: refusals(1),
+        },
+    })
+}
