@@ -34,7 +34,13 @@ pub fn keygen(private: &Path, public: &Path) -> Result<()> {
         .try_fill_bytes(&mut seed)
         .map_err(|e| Error::Invalid(format!("the OS random source failed: {e}")))?;
     let key = SigningKey::from_bytes(&seed);
-    let pem = key
+    // PKCS#8 v1 (no embedded public key), as OpenSSL writes it: OpenSSL 3.0 cannot read the
+    // v2 form ed25519-dalek writes by default.
+    let v1 = ed25519_dalek::pkcs8::KeypairBytes {
+        secret_key: key.to_bytes(),
+        public_key: None,
+    };
+    let pem = v1
         .to_pkcs8_pem(LineEnding::LF)
         .map_err(|e| Error::Invalid(format!("encoding the private key: {e}")))?;
     let public_pem = key
