@@ -44,7 +44,10 @@ fn expect(args: &[&str], code: i32) -> String {
 fn refused(args: &[&str], file: &Path) -> String {
     let o = litevla(args);
     let text = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(!o.status.success(), "litevla {args:?} should refuse:\n{text}");
+    assert!(
+        !o.status.success(),
+        "litevla {args:?} should refuse:\n{text}"
+    );
     assert!(
         text.contains(p(file)),
         "litevla {args:?}: the message names {}:\n{text}",
@@ -84,16 +87,24 @@ fn fixture() -> &'static Fixture {
                 let lm = LoadedModel::load(p(&ck), &candle_core::Device::Cpu).unwrap();
                 let limits = [Interval::new(-0.5, 0.5), Interval::new(-1.0, 1.0)];
                 let req = CodecRequest::default();
-                ActionContract::build(lm.processor.tokenizer(), &req, limits, Some(limits))
-                    .unwrap()
+                ActionContract::build(lm.processor.tokenizer(), &req, limits, Some(limits)).unwrap()
             });
             c.save(&ck.join(CONTRACT_FILE)).unwrap();
             let out = f.path(&format!("export{seed}"));
             let name = "tb".to_string();
             expect(
                 &[
-                    "export", "--model", p(&ck), "--out", p(&out), "--name", &name, "--quant",
-                    "q4_k_m", "--threads", "2",
+                    "export",
+                    "--model",
+                    p(&ck),
+                    "--out",
+                    p(&out),
+                    "--name",
+                    &name,
+                    "--quant",
+                    "q4_k_m",
+                    "--threads",
+                    "2",
                 ],
                 0,
             );
@@ -199,37 +210,92 @@ fn a_bit_flipped_export_is_refused_by_bench_run_verify_and_validate_naming_the_f
     let rec = f.path("pass/release.json");
     // The intact copy loads and is the one the record judged.
     expect(
-        &["bench", "--model", p(&text), "--runs", "1", "--warmup", "0", "--threads", "2",
-          "--release", p(&rec)],
+        &[
+            "bench",
+            "--model",
+            p(&text),
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--threads",
+            "2",
+            "--release",
+            p(&rec),
+        ],
         0,
     );
     flip_tensor_bytes(&text);
     let e = refused(
-        &["bench", "--model", p(&text), "--runs", "1", "--warmup", "0", "--threads", "2"],
+        &[
+            "bench",
+            "--model",
+            p(&text),
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--threads",
+            "2",
+        ],
         &text,
     );
     assert!(e.contains("tb-q4_k_m.manifest.json"), "{e}");
     refused(
-        &["run", "--model", p(&text), "--instruction", "go", "--duration", "1",
-          "--localhost-only"],
+        &[
+            "run",
+            "--model",
+            p(&text),
+            "--instruction",
+            "go",
+            "--duration",
+            "1",
+            "--localhost-only",
+        ],
         &text,
     );
-    refused(&["verify", "--release", p(&rec), "--model", p(&text)], &text);
+    refused(
+        &["verify", "--release", p(&rec), "--model", p(&text)],
+        &text,
+    );
     // Without the manifest it is the record that refuses it.
     std::fs::remove_file(manifest_path(&text)).unwrap();
     let e = refused(
-        &["run", "--model", p(&text), "--instruction", "go", "--duration", "1",
-          "--localhost-only", "--release", p(&rec)],
+        &[
+            "run",
+            "--model",
+            p(&text),
+            "--instruction",
+            "go",
+            "--duration",
+            "1",
+            "--localhost-only",
+            "--release",
+            p(&rec),
+        ],
         &text,
     );
     assert!(e.contains("not the text GGUF"), "{e}");
     // validate loads through the same loader: it cannot judge a damaged file (exit 2).
-    std::fs::copy(manifest_path(&f.path("export0/tb-q4_k_m.gguf")), manifest_path(&text)).unwrap();
+    std::fs::copy(
+        manifest_path(&f.path("export0/tb-q4_k_m.gguf")),
+        manifest_path(&text),
+    )
+    .unwrap();
     let (r, data) = (f.path("ckpt0"), f.path("data"));
     let out = f.path("flipped-report");
     let msg = expect(
-        &["validate", "--reference", p(&r), "--candidate", p(&text), "--data", p(&data),
-          "--out", p(&out)],
+        &[
+            "validate",
+            "--reference",
+            p(&r),
+            "--candidate",
+            p(&text),
+            "--data",
+            p(&data),
+            "--out",
+            p(&out),
+        ],
         2,
     );
     assert!(msg.contains(p(&text)), "{msg}");
@@ -241,10 +307,23 @@ fn a_record_for_other_files_and_a_fail_record_are_refused() {
     let f = fixture();
     let other = f.path("export1/tb-q4_k_m.gguf");
     let pass = f.path("pass/release.json");
-    refused(&["verify", "--release", p(&pass), "--model", p(&other)], &other);
     refused(
-        &["run", "--model", p(&other), "--instruction", "go", "--duration", "1",
-          "--localhost-only", "--release", p(&pass)],
+        &["verify", "--release", p(&pass), "--model", p(&other)],
+        &other,
+    );
+    refused(
+        &[
+            "run",
+            "--model",
+            p(&other),
+            "--instruction",
+            "go",
+            "--duration",
+            "1",
+            "--localhost-only",
+            "--release",
+            p(&pass),
+        ],
         &other,
     );
     // seed 1 acts differently from seed 0: the strict gate failed it, and its record says so.
@@ -253,7 +332,17 @@ fn a_record_for_other_files_and_a_fail_record_are_refused() {
     let e = refused(&["verify", "--release", p(&fail)], &fail);
     assert!(e.contains("FAIL"), "{e}");
     refused(
-        &["bench", "--model", p(&other), "--runs", "1", "--warmup", "0", "--release", p(&fail)],
+        &[
+            "bench",
+            "--model",
+            p(&other),
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--release",
+            p(&fail),
+        ],
         &fail,
     );
 }
@@ -265,8 +354,17 @@ fn require_release_looks_beside_the_gguf_and_a_manifestless_gguf_loads_with_a_wa
     copy_export(&f.path("export0"), &dir);
     let text = dir.join("tb-q4_k_m.gguf");
     let bench = |extra: &[&str]| {
-        let mut a = vec!["bench", "--model", p(&text), "--runs", "1", "--warmup", "0",
-                         "--threads", "2"];
+        let mut a = vec![
+            "bench",
+            "--model",
+            p(&text),
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--threads",
+            "2",
+        ];
         a.extend(extra);
         a.iter().map(|s| s.to_string()).collect::<Vec<_>>()
     };
@@ -274,10 +372,18 @@ fn require_release_looks_beside_the_gguf_and_a_manifestless_gguf_loads_with_a_wa
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let e = refused(&args, &text);
     assert!(e.contains("tb-q4_k_m.release.json"), "{e}");
-    std::fs::copy(f.path("pass/release.json"), dir.join("tb-q4_k_m.release.json")).unwrap();
+    std::fs::copy(
+        f.path("pass/release.json"),
+        dir.join("tb-q4_k_m.release.json"),
+    )
+    .unwrap();
     expect(&args, 0);
     // A FAIL record beside it is refused.
-    std::fs::copy(f.path("fail/release.json"), dir.join("tb-q4_k_m.release.json")).unwrap();
+    std::fs::copy(
+        f.path("fail/release.json"),
+        dir.join("tb-q4_k_m.release.json"),
+    )
+    .unwrap();
     refused(&args, &dir.join("tb-q4_k_m.release.json"));
     // No manifest: loads, with a warning that names what is missing.
     std::fs::remove_file(manifest_path(&text)).unwrap();
@@ -295,34 +401,67 @@ fn a_signed_record_verifies_and_any_tampering_is_refused() {
     expect(&["release", "keygen", "--out", p(&keys.join("ship"))], 0);
     expect(&["release", "keygen", "--out", p(&keys.join("other"))], 0);
     let (key, public) = (keys.join("ship.pem"), keys.join("ship.pub.pem"));
-    validate(f, "export0", "loose.toml", "signed", &["--sign-key", p(&key)], 0);
+    validate(
+        f,
+        "export0",
+        "loose.toml",
+        "signed",
+        &["--sign-key", p(&key)],
+        0,
+    );
     let rec = f.path("signed/release.json");
     let sig = f.path("signed/release.json.sig");
     assert_eq!(std::fs::metadata(&sig).unwrap().len(), 64);
-    let out = expect(&["verify", "--release", p(&rec), "--public-key", p(&public)], 0);
+    let out = expect(
+        &["verify", "--release", p(&rec), "--public-key", p(&public)],
+        0,
+    );
     assert!(out.contains("signature valid"), "{out}");
     // Another key.
     let other = keys.join("other.pub.pem");
-    refused(&["verify", "--release", p(&rec), "--public-key", p(&other)], &rec);
+    refused(
+        &["verify", "--release", p(&rec), "--public-key", p(&other)],
+        &rec,
+    );
     // A changed record (one figure): the signature no longer matches.
     let original = std::fs::read_to_string(&rec).unwrap();
     let edited = original.replacen("\"frames\": 4", "\"frames\": 5", 1);
     assert_ne!(edited, original);
     std::fs::write(&rec, &edited).unwrap();
-    refused(&["verify", "--release", p(&rec), "--public-key", p(&public)], &rec);
+    refused(
+        &["verify", "--release", p(&rec), "--public-key", p(&public)],
+        &rec,
+    );
     std::fs::write(&rec, &original).unwrap();
     // A changed signature, and a missing one.
     let mut s = std::fs::read(&sig).unwrap();
     s[10] ^= 1;
     std::fs::write(&sig, &s).unwrap();
-    refused(&["verify", "--release", p(&rec), "--public-key", p(&public)], &rec);
+    refused(
+        &["verify", "--release", p(&rec), "--public-key", p(&public)],
+        &rec,
+    );
     std::fs::remove_file(&sig).unwrap();
-    refused(&["verify", "--release", p(&rec), "--public-key", p(&public)], &sig);
+    refused(
+        &["verify", "--release", p(&rec), "--public-key", p(&public)],
+        &sig,
+    );
     // The loader checks signatures too.
     let text = f.path("export0/tb-q4_k_m.gguf");
     refused(
-        &["bench", "--model", p(&text), "--runs", "1", "--warmup", "0", "--release", p(&rec),
-          "--public-key", p(&public)],
+        &[
+            "bench",
+            "--model",
+            p(&text),
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--release",
+            p(&rec),
+            "--public-key",
+            p(&public),
+        ],
         &sig,
     );
 }
@@ -370,14 +509,25 @@ fn a_killed_export_leaves_nothing_under_a_final_name_and_a_rerun_succeeds() {
     let ck = f.path("ckpt0");
     let out = f.path("killed-export");
     let args = [
-        "export", "--model", p(&ck), "--out", p(&out), "--name", "k", "--quant", "q4_k_m",
-        "--threads", "2",
+        "export",
+        "--model",
+        p(&ck),
+        "--out",
+        p(&out),
+        "--name",
+        "k",
+        "--quant",
+        "q4_k_m",
+        "--threads",
+        "2",
     ];
     let finals = |d: &Path| names(d, |n| !n.starts_with('.'));
     // Kill points: the first temporary file, the quantizer's output, the mmproj's.
     let points: [(&str, fn(&str) -> bool); 3] = [
         ("first temporary file", |n| n.starts_with('.')),
-        ("quantizer output", |n| n.starts_with("..k-q4_k_m.gguf.tmp-")),
+        ("quantizer output", |n| {
+            n.starts_with("..k-q4_k_m.gguf.tmp-")
+        }),
         ("mmproj", |n| n.starts_with(".mmproj-k-")),
     ];
     for (what, hit) in points {
@@ -393,7 +543,9 @@ fn a_killed_export_leaves_nothing_under_a_final_name_and_a_rerun_succeeds() {
         PairCheck::Matches { .. }
     ));
     // Re-exporting over a complete export and killed: the old files stay whole and consistent.
-    let landed = kill_when(&args, &out, |d| !names(d, |n| n.starts_with(".k-")).is_empty());
+    let landed = kill_when(&args, &out, |d| {
+        !names(d, |n| n.starts_with(".k-")).is_empty()
+    });
     assert!(landed);
     assert!(matches!(
         Manifest::check_pair(&text, &mm).unwrap(),
@@ -411,9 +563,7 @@ fn a_killed_merge_leaves_nothing_under_the_final_name_and_a_rerun_succeeds() {
         r: 4,
         alpha: 8.0,
         dropout: 0.0,
-        targets: litevla::model::lora::TargetModules::any_of(&[
-            litevla::model::lora::TEXT_TARGETS,
-        ]),
+        targets: litevla::model::lora::TargetModules::any_of(&[litevla::model::lora::TEXT_TARGETS]),
         base_model: "tiny".into(),
         use_rslora: false,
     };
@@ -422,7 +572,13 @@ fn a_killed_merge_leaves_nothing_under_the_final_name_and_a_rerun_succeeds() {
     drop(adapter);
     let (out, adapter) = (run.join("merged"), run.join("adapter"));
     let args = [
-        "merge", "--base", p(&ck), "--adapter", p(&adapter), "--out", p(&out),
+        "merge",
+        "--base",
+        p(&ck),
+        "--adapter",
+        p(&adapter),
+        "--out",
+        p(&out),
         "--no-contract",
     ];
     let staging = |d: &Path| names(d, |n| n.starts_with(".merged.merge-"));
@@ -433,7 +589,10 @@ fn a_killed_merge_leaves_nothing_under_the_final_name_and_a_rerun_succeeds() {
     };
     let points: [(&str, Box<dyn Fn(&Path) -> bool>); 3] = [
         ("staging folder", Box::new(|d| !staging(d).is_empty())),
-        ("weights being written", Box::new(|d| in_staging(d, "model.safetensors"))),
+        (
+            "weights being written",
+            Box::new(|d| in_staging(d, "model.safetensors")),
+        ),
         ("side files", Box::new(|d| in_staging(d, "config.json"))),
     ];
     for (what, ready) in &points {

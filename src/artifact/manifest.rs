@@ -160,7 +160,10 @@ pub(crate) mod tests {
     #[test]
     fn round_trips_and_names_a_bad_file() {
         let dir = tempfile::tempdir().unwrap();
-        let (t, mm) = (dir.path().join("m-f32.gguf"), dir.path().join("mmproj-m-f32.gguf"));
+        let (t, mm) = (
+            dir.path().join("m-f32.gguf"),
+            dir.path().join("mmproj-m-f32.gguf"),
+        );
         std::fs::write(&t, b"text").unwrap();
         std::fs::write(&mm, b"vision").unwrap();
         let m = manifest(&t, &mm);
@@ -173,7 +176,10 @@ pub(crate) mod tests {
     #[test]
     fn check_pair_refuses_changed_bytes_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
-        let (t, mm) = (dir.path().join("m-f32.gguf"), dir.path().join("mmproj-m-f32.gguf"));
+        let (t, mm) = (
+            dir.path().join("m-f32.gguf"),
+            dir.path().join("mmproj-m-f32.gguf"),
+        );
         std::fs::write(&t, b"text").unwrap();
         std::fs::write(&mm, b"vision").unwrap();
         assert!(matches!(

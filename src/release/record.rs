@@ -218,7 +218,10 @@ pub(crate) mod tests {
     fn canonical_json_round_trips_with_sorted_keys() {
         let r = sample();
         let json = r.to_json();
-        assert_eq!(ReleaseRecord::from_json_slice(json.as_bytes(), "x").unwrap(), r);
+        assert_eq!(
+            ReleaseRecord::from_json_slice(json.as_bytes(), "x").unwrap(),
+            r
+        );
         assert_eq!(json, r.clone().to_json());
         let top: Vec<&str> = json
             .lines()

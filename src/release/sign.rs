@@ -101,10 +101,7 @@ pub fn verify_file(record: &Path, key: &VerifyingKey) -> Result<()> {
     let sig = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
     let sig: [u8; 64] = sig.as_slice().try_into().map_err(|_| Error::Integrity {
         path: path.display().to_string(),
-        msg: format!(
-            "{} bytes; an ed25519 signature is 64 raw bytes",
-            sig.len()
-        ),
+        msg: format!("{} bytes; an ed25519 signature is 64 raw bytes", sig.len()),
     })?;
     let bytes = std::fs::read(record).map_err(|e| Error::io(record, e))?;
     key.verify_strict(&bytes, &Signature::from_bytes(&sig))
@@ -148,7 +145,10 @@ mod tests {
         // A truncated signature names the signature file.
         std::fs::write(&sig, [0u8; 10]).unwrap();
         let e = verify_file(&r, &public).unwrap_err().to_string();
-        assert!(e.contains("release.json.sig") && e.contains("64 raw bytes"), "{e}");
+        assert!(
+            e.contains("release.json.sig") && e.contains("64 raw bytes"),
+            "{e}"
+        );
         // A private key where a public one belongs names the file.
         let e = load_verifying_key(&k).unwrap_err().to_string();
         assert!(e.starts_with(&k.display().to_string()), "{e}");
@@ -158,7 +158,10 @@ mod tests {
     /// keys load in it (skipped when no `openssl` binary is on PATH).
     #[test]
     fn openssl_reads_our_keys_and_signatures() {
-        let Ok(v) = std::process::Command::new("openssl").arg("version").output() else {
+        let Ok(v) = std::process::Command::new("openssl")
+            .arg("version")
+            .output()
+        else {
             eprintln!("openssl interop skipped: no openssl on PATH");
             return;
         };
@@ -171,21 +174,39 @@ mod tests {
                 .current_dir(d)
                 .output()
                 .unwrap();
-            (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
+            (
+                o.status.success(),
+                String::from_utf8_lossy(&o.stderr).into_owned(),
+            )
         };
         std::fs::write(d.join("release.json"), b"{}\n").unwrap();
         // OpenSSL's key, our signature, OpenSSL's verification.
         assert!(ossl(&["genpkey", "-algorithm", "ed25519", "-out", "o.pem"]).0);
         assert!(ossl(&["pkey", "-in", "o.pem", "-pubout", "-out", "o.pub.pem"]).0);
-        sign_file(&d.join("release.json"), &load_signing_key(&d.join("o.pem")).unwrap()).unwrap();
+        sign_file(
+            &d.join("release.json"),
+            &load_signing_key(&d.join("o.pem")).unwrap(),
+        )
+        .unwrap();
         let check = [
-            "pkeyutl", "-verify", "-pubin", "-inkey", "o.pub.pem", "-rawin", "-in",
-            "release.json", "-sigfile", "release.json.sig",
+            "pkeyutl",
+            "-verify",
+            "-pubin",
+            "-inkey",
+            "o.pub.pem",
+            "-rawin",
+            "-in",
+            "release.json",
+            "-sigfile",
+            "release.json.sig",
         ];
         let (ok, err) = ossl(&check);
         assert!(ok, "{err}");
-        verify_file(&d.join("release.json"), &load_verifying_key(&d.join("o.pub.pem")).unwrap())
-            .unwrap();
+        verify_file(
+            &d.join("release.json"),
+            &load_verifying_key(&d.join("o.pub.pem")).unwrap(),
+        )
+        .unwrap();
         // Our keys in OpenSSL: it derives the same public key from our private key.
         keygen(&d.join("k.pem"), &d.join("k.pub.pem")).unwrap();
         assert!(ossl(&["pkey", "-in", "k.pem", "-pubout", "-out", "derived.pem"]).0);
@@ -194,12 +215,24 @@ mod tests {
             std::fs::read_to_string(d.join("k.pub.pem")).unwrap()
         );
         // And OpenSSL's signature verifies with ours.
-        assert!(ossl(&[
-            "pkeyutl", "-sign", "-inkey", "k.pem", "-rawin", "-in", "release.json", "-out",
-            "release.json.sig"
-        ])
-        .0);
-        verify_file(&d.join("release.json"), &load_verifying_key(&d.join("k.pub.pem")).unwrap())
-            .unwrap();
+        assert!(
+            ossl(&[
+                "pkeyutl",
+                "-sign",
+                "-inkey",
+                "k.pem",
+                "-rawin",
+                "-in",
+                "release.json",
+                "-out",
+                "release.json.sig"
+            ])
+            .0
+        );
+        verify_file(
+            &d.join("release.json"),
+            &load_verifying_key(&d.join("k.pub.pem")).unwrap(),
+        )
+        .unwrap();
     }
 }

@@ -87,7 +87,9 @@ mod tests {
         verify(&rec, Some(&t), None, None).unwrap();
         let other = d.join("other.gguf");
         std::fs::write(&other, b"texT").unwrap();
-        let e = verify(&rec, Some(&other), None, None).unwrap_err().to_string();
+        let e = verify(&rec, Some(&other), None, None)
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with(&other.display().to_string()), "{e}");
         // A missing signature is refused when a key is given.
         let (k, p) = (d.join("k.pem"), d.join("k.pub.pem"));

@@ -28,9 +28,12 @@ impl ReleaseGate {
 /// Where `--require-release` looks for the record of `text` (`NAME-<quant>.gguf`), beside
 /// it: `NAME-<quant>.release.json`, else `release.json`.
 pub fn release_beside(text: &Path) -> Option<PathBuf> {
-    [text.with_extension(RELEASE_FILE), text.with_file_name(RELEASE_FILE)]
-        .into_iter()
-        .find(|p| p.is_file())
+    [
+        text.with_extension(RELEASE_FILE),
+        text.with_file_name(RELEASE_FILE),
+    ]
+    .into_iter()
+    .find(|p| p.is_file())
 }
 
 /// Checks the pair before llama.cpp reads it: a mismatch with its manifest or with the

@@ -5,7 +5,7 @@ use crate::artifact::{hash_path, FileDigest};
 use crate::data::{FRAMES_FILE, MANIFEST_FILE, SPLITS_FILE};
 use crate::release::record::SCHEMA_VERSION;
 use crate::release::{
-    DataRef, Figures, ReferenceRef, ReleaseRecord, Verdict, record::ReferenceAdapter,
+    record::ReferenceAdapter, DataRef, Figures, ReferenceRef, ReleaseRecord, Verdict,
 };
 use crate::{Error, Result};
 use std::path::Path;

@@ -12,11 +12,11 @@
 
 use super::{drift, open_checked, quality, run_policies, verdict, Quality, Thresholds, ValFrame};
 use crate::action::{ActionCodec, ActionContract, DIMS};
+use crate::artifact::export_name;
 use crate::data::Split;
 use crate::export::quantize::{bits_per_weight, quantize, type_name, TensorOverride};
 use crate::export::{quantizable, tensor_types};
 use crate::policy::{Decision, Policy};
-use crate::artifact::export_name;
 use crate::runtime::{EngineOptions, PolicySpec};
 use crate::{Error, Result};
 use candle_core::quantized::GgmlDType;
