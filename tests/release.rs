@@ -491,6 +491,10 @@ fn kill_when(args: &[&str], dir: &Path, ready: impl Fn(&Path) -> bool) -> bool {
     true
 }
 
+/// A kill point: which file name (export) or folder state (merge) to kill at.
+type NamePred = fn(&str) -> bool;
+type DirPred<'a> = Box<dyn Fn(&Path) -> bool + 'a>;
+
 /// Names in `dir` that match `pred`.
 fn names(dir: &Path, pred: impl Fn(&str) -> bool) -> Vec<String> {
     std::fs::read_dir(dir)
@@ -523,7 +527,7 @@ fn a_killed_export_leaves_nothing_under_a_final_name_and_a_rerun_succeeds() {
     ];
     let finals = |d: &Path| names(d, |n| !n.starts_with('.'));
     // Kill points: the first temporary file, the quantizer's output, the mmproj's.
-    let points: [(&str, fn(&str) -> bool); 3] = [
+    let points: [(&str, NamePred); 3] = [
         ("first temporary file", |n| n.starts_with('.')),
         ("quantizer output", |n| {
             n.starts_with("..k-q4_k_m.gguf.tmp-")
@@ -587,7 +591,7 @@ fn a_killed_merge_leaves_nothing_under_the_final_name_and_a_rerun_succeeds() {
             .iter()
             .any(|s| names(&d.join(s), |n| n.starts_with(file)).len() == 1)
     };
-    let points: [(&str, Box<dyn Fn(&Path) -> bool>); 3] = [
+    let points: [(&str, DirPred); 3] = [
         ("staging folder", Box::new(|d| !staging(d).is_empty())),
         (
             "weights being written",
@@ -597,7 +601,12 @@ fn a_killed_merge_leaves_nothing_under_the_final_name_and_a_rerun_succeeds() {
     ];
     for (what, ready) in &points {
         let landed = kill_when(&args, &run, ready);
-        // The last points are short; a merge that finished first is complete, not partial.
+        // The staging folder comes before the model is loaded, so that kill always lands; the
+        // later points are short, and a merge that finished first is complete, not partial.
+        assert!(
+            landed || *what != "staging folder",
+            "merge finished before staging"
+        );
         if !landed {
             eprintln!("merge finished before the kill point ({what})");
             std::fs::remove_dir_all(&out).unwrap();

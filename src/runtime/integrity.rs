@@ -6,6 +6,7 @@ use crate::artifact::{FileDigest, Manifest, PairCheck};
 use crate::release::verify::load_checked;
 use crate::release::RELEASE_FILE;
 use crate::{Error, Result};
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 /// Which release record, if any, a GGUF pair must be covered by before it loads.
@@ -36,6 +37,16 @@ pub fn release_beside(text: &Path) -> Option<PathBuf> {
     .find(|p| p.is_file())
 }
 
+/// Warns once per process per message: a sweep that reloads the same work file (validate
+/// --sensitivity) says it once.
+fn warn_once(msg: String) {
+    static SAID: std::sync::Mutex<BTreeSet<String>> = std::sync::Mutex::new(BTreeSet::new());
+    let mut said = SAID.lock().unwrap_or_else(|e| e.into_inner());
+    if said.insert(msg.clone()) {
+        tracing::warn!("{msg}");
+    }
+}
+
 /// Checks the pair before llama.cpp reads it: a mismatch with its manifest or with the
 /// release record the gate asks for is an error naming the file.
 pub(crate) fn check_pair(text: &Path, mmproj: &Path, gate: &ReleaseGate) -> Result<()> {
@@ -61,20 +72,20 @@ pub(crate) fn check_pair(text: &Path, mmproj: &Path, gate: &ReleaseGate) -> Resu
             text,
             mmproj,
         } => {
-            tracing::warn!(
+            warn_once(format!(
                 "{} is not the mmproj {} pairs with {}; only the text file was checked",
                 mmproj.path,
                 manifest.display(),
                 text.path
-            );
+            ));
             Some((text, mmproj))
         }
         PairCheck::NoManifest => {
-            tracing::warn!(
+            warn_once(format!(
                 "no export manifest {} beside {}: its bytes are not checked",
                 crate::artifact::manifest_path(text).display(),
                 text.display()
-            );
+            ));
             None
         }
     };
