@@ -11,12 +11,14 @@ use litevla::action::contract::{ActionContract, CodecRequest, Interval, CONTRACT
 use litevla::artifact::{manifest_path, Manifest, PairCheck};
 use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use litevla::model::LoadedModel;
+use std::ffi::OsStr;
+use std::fmt::Debug;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-fn litevla(args: &[&str]) -> Output {
+fn litevla<S: AsRef<OsStr>>(args: &[S]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_litevla"))
         .args(args)
         .env("RAYON_NUM_THREADS", "2")
@@ -29,7 +31,7 @@ fn p(path: &Path) -> &str {
 }
 
 /// Runs `args`, expects exit `code`, returns stdout + stderr.
-fn expect(args: &[&str], code: i32) -> String {
+fn expect<S: AsRef<OsStr> + Debug>(args: &[S], code: i32) -> String {
     let o = litevla(args);
     let text = format!(
         "{}{}",
@@ -41,7 +43,7 @@ fn expect(args: &[&str], code: i32) -> String {
 }
 
 /// Asserts `args` fails with a message naming `file`.
-fn refused(args: &[&str], file: &Path) -> String {
+fn refused<S: AsRef<OsStr> + Debug>(args: &[S], file: &Path) -> String {
     let o = litevla(args);
     let text = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(
@@ -54,6 +56,22 @@ fn refused(args: &[&str], file: &Path) -> String {
         file.display()
     );
     text
+}
+
+/// `litevla bench` of `model` for one frame, then `extra`.
+fn bench(model: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a = vec!["bench", "--model", p(model), "--runs", "1", "--warmup", "0"];
+    a.extend(["--threads", "2"]);
+    a.extend(extra);
+    a.into_iter().map(String::from).collect()
+}
+
+/// `litevla run` of `model` for a second, then `extra` (every use here is refused at load).
+fn node(model: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a = vec!["run", "--model", p(model), "--instruction", "go"];
+    a.extend(["--duration", "1", "--localhost-only"]);
+    a.extend(extra);
+    a.into_iter().map(String::from).collect()
 }
 
 /// Loose enough that any export of the reference passes; strict enough that any difference fails.
@@ -209,72 +227,18 @@ fn a_bit_flipped_export_is_refused_by_bench_run_verify_and_validate_naming_the_f
     let text = dir.join("tb-q4_k_m.gguf");
     let rec = f.path("pass/release.json");
     // The intact copy loads and is the one the record judged.
-    expect(
-        &[
-            "bench",
-            "--model",
-            p(&text),
-            "--runs",
-            "1",
-            "--warmup",
-            "0",
-            "--threads",
-            "2",
-            "--release",
-            p(&rec),
-        ],
-        0,
-    );
+    expect(&bench(&text, &["--release", p(&rec)]), 0);
     flip_tensor_bytes(&text);
-    let e = refused(
-        &[
-            "bench",
-            "--model",
-            p(&text),
-            "--runs",
-            "1",
-            "--warmup",
-            "0",
-            "--threads",
-            "2",
-        ],
-        &text,
-    );
+    let e = refused(&bench(&text, &[]), &text);
     assert!(e.contains("tb-q4_k_m.manifest.json"), "{e}");
-    refused(
-        &[
-            "run",
-            "--model",
-            p(&text),
-            "--instruction",
-            "go",
-            "--duration",
-            "1",
-            "--localhost-only",
-        ],
-        &text,
-    );
+    refused(&node(&text, &[]), &text);
     refused(
         &["verify", "--release", p(&rec), "--model", p(&text)],
         &text,
     );
     // Without the manifest it is the record that refuses it.
     std::fs::remove_file(manifest_path(&text)).unwrap();
-    let e = refused(
-        &[
-            "run",
-            "--model",
-            p(&text),
-            "--instruction",
-            "go",
-            "--duration",
-            "1",
-            "--localhost-only",
-            "--release",
-            p(&rec),
-        ],
-        &text,
-    );
+    let e = refused(&node(&text, &["--release", p(&rec)]), &text);
     assert!(e.contains("not the text GGUF"), "{e}");
     // validate loads through the same loader: it cannot judge a damaged file (exit 2).
     std::fs::copy(
@@ -311,40 +275,13 @@ fn a_record_for_other_files_and_a_fail_record_are_refused() {
         &["verify", "--release", p(&pass), "--model", p(&other)],
         &other,
     );
-    refused(
-        &[
-            "run",
-            "--model",
-            p(&other),
-            "--instruction",
-            "go",
-            "--duration",
-            "1",
-            "--localhost-only",
-            "--release",
-            p(&pass),
-        ],
-        &other,
-    );
+    refused(&node(&other, &["--release", p(&pass)]), &other);
     // seed 1 acts differently from seed 0: the strict gate failed it, and its record says so.
     let fail = f.path("fail/release.json");
     assert_eq!(record(&f.path("fail"))["verdict"], "fail");
     let e = refused(&["verify", "--release", p(&fail)], &fail);
     assert!(e.contains("FAIL"), "{e}");
-    refused(
-        &[
-            "bench",
-            "--model",
-            p(&other),
-            "--runs",
-            "1",
-            "--warmup",
-            "0",
-            "--release",
-            p(&fail),
-        ],
-        &fail,
-    );
+    refused(&bench(&other, &["--release", p(&fail)]), &fail);
 }
 
 #[test]
@@ -353,23 +290,7 @@ fn require_release_looks_beside_the_gguf_and_a_manifestless_gguf_loads_with_a_wa
     let dir = f.path("shipped");
     copy_export(&f.path("export0"), &dir);
     let text = dir.join("tb-q4_k_m.gguf");
-    let bench = |extra: &[&str]| {
-        let mut a = vec![
-            "bench",
-            "--model",
-            p(&text),
-            "--runs",
-            "1",
-            "--warmup",
-            "0",
-            "--threads",
-            "2",
-        ];
-        a.extend(extra);
-        a.iter().map(|s| s.to_string()).collect::<Vec<_>>()
-    };
-    let args = bench(&["--require-release"]);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let args = bench(&text, &["--require-release"]);
     let e = refused(&args, &text);
     assert!(e.contains("tb-q4_k_m.release.json"), "{e}");
     std::fs::copy(
@@ -387,9 +308,7 @@ fn require_release_looks_beside_the_gguf_and_a_manifestless_gguf_loads_with_a_wa
     refused(&args, &dir.join("tb-q4_k_m.release.json"));
     // No manifest: loads, with a warning that names what is missing.
     std::fs::remove_file(manifest_path(&text)).unwrap();
-    let args = bench(&[]);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let out = expect(&args, 0);
+    let out = expect(&bench(&text, &[]), 0);
     assert!(out.contains("no export manifest"), "{out}");
 }
 
@@ -448,22 +367,8 @@ fn a_signed_record_verifies_and_any_tampering_is_refused() {
     );
     // The loader checks signatures too.
     let text = f.path("export0/tb-q4_k_m.gguf");
-    refused(
-        &[
-            "bench",
-            "--model",
-            p(&text),
-            "--runs",
-            "1",
-            "--warmup",
-            "0",
-            "--release",
-            p(&rec),
-            "--public-key",
-            p(&public),
-        ],
-        &sig,
-    );
+    let key = ["--release", p(&rec), "--public-key", p(&public)];
+    refused(&bench(&text, &key), &sig);
 }
 
 /// Spawns `args`, SIGKILLs it as soon as `ready(dir)` holds (polling), and returns whether the

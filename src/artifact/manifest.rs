@@ -157,15 +157,18 @@ pub(crate) mod tests {
         }
     }
 
+    /// A text file and an mmproj in `dir`.
+    fn pair(dir: &Path) -> (PathBuf, PathBuf) {
+        let (t, mm) = (dir.join("m-f32.gguf"), dir.join("mmproj-m-f32.gguf"));
+        std::fs::write(&t, b"text").unwrap();
+        std::fs::write(&mm, b"vision").unwrap();
+        (t, mm)
+    }
+
     #[test]
     fn round_trips_and_names_a_bad_file() {
         let dir = tempfile::tempdir().unwrap();
-        let (t, mm) = (
-            dir.path().join("m-f32.gguf"),
-            dir.path().join("mmproj-m-f32.gguf"),
-        );
-        std::fs::write(&t, b"text").unwrap();
-        std::fs::write(&mm, b"vision").unwrap();
+        let (t, mm) = pair(dir.path());
         let m = manifest(&t, &mm);
         let json = serde_json::to_vec(&m).unwrap();
         assert_eq!(Manifest::from_json_slice(&json, "x").unwrap(), m);
@@ -176,12 +179,7 @@ pub(crate) mod tests {
     #[test]
     fn check_pair_refuses_changed_bytes_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
-        let (t, mm) = (
-            dir.path().join("m-f32.gguf"),
-            dir.path().join("mmproj-m-f32.gguf"),
-        );
-        std::fs::write(&t, b"text").unwrap();
-        std::fs::write(&mm, b"vision").unwrap();
+        let (t, mm) = pair(dir.path());
         assert!(matches!(
             Manifest::check_pair(&t, &mm).unwrap(),
             PairCheck::NoManifest
