@@ -2,6 +2,7 @@
 //! action drift, and run the policy on a robot.
 
 pub mod action;
+pub mod artifact;
 pub mod cli;
 pub mod data;
 pub mod demo;
@@ -13,6 +14,7 @@ pub mod model;
 pub mod plot;
 pub mod policy;
 pub mod pretrain;
+pub mod release;
 pub mod ros;
 pub mod runtime;
 pub mod sim;

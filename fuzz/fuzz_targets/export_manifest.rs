@@ -3,16 +3,13 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use litevla::export::Manifest;
+use litevla::artifact::Manifest;
 
 fuzz_target!(|data: &[u8]| {
-    let Ok(text) = std::str::from_utf8(data) else {
-        return;
-    };
-    let Ok(m) = Manifest::from_json(text, "fuzz.manifest.json") else {
+    let Ok(m) = Manifest::from_json_slice(data, "fuzz.manifest.json") else {
         return;
     };
     let json = serde_json::to_string(&m).unwrap();
-    let back = Manifest::from_json(&json, "round trip").expect("own JSON loads");
+    let back = Manifest::from_json_slice(json.as_bytes(), "round trip").expect("own JSON loads");
     assert_eq!(serde_json::to_string(&back).unwrap(), json);
 });

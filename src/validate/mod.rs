@@ -2,9 +2,11 @@
 //! and measure how differently they drive, next to how well each drives, against thresholds.
 
 pub mod fidelity;
+mod release;
 mod report;
 pub mod sensitivity;
 
+pub use release::{release_record, Judged};
 pub use report::write_report;
 
 use crate::action::{Action, ActionCodec, ActionContract, DIMS};
@@ -410,6 +412,9 @@ pub struct Report {
     pub split: String,
     pub frames: usize,
     pub thresholds: Thresholds,
+    /// sha256 of the action contract both policies use (its canonical JSON); none when
+    /// validation could not run.
+    pub contract_sha256: Option<String>,
     /// Reference against candidate: what the gate judges.
     pub drift: Drift,
     /// Stage attribution, when an F32 GGUF of the same model was given: reference against
@@ -443,6 +448,7 @@ impl Report {
             split: format!("{:?}", data.1).to_lowercase(),
             frames: 0,
             thresholds: thresholds.clone(),
+            contract_sha256: None,
             drift: Drift::default(),
             conversion: None,
             quantization: None,
@@ -559,6 +565,7 @@ pub fn validate(
         split: format!("{:?}", data.1).to_lowercase(),
         frames: frames.len(),
         thresholds: thresholds.clone(),
+        contract_sha256: Some(crate::artifact::sha256_hex(contract.to_json().as_bytes())),
         drift: d,
         conversion,
         quantization,

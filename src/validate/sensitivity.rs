@@ -12,11 +12,12 @@
 
 use super::{drift, open_checked, quality, run_policies, verdict, Quality, Thresholds, ValFrame};
 use crate::action::{ActionCodec, ActionContract, DIMS};
+use crate::artifact::export_name;
 use crate::data::Split;
 use crate::export::quantize::{bits_per_weight, quantize, type_name, TensorOverride};
 use crate::export::{quantizable, tensor_types};
 use crate::policy::{Decision, Policy};
-use crate::runtime::{export_name, EngineOptions, PolicySpec};
+use crate::runtime::{EngineOptions, PolicySpec};
 use crate::{Error, Result};
 use candle_core::quantized::GgmlDType;
 use indicatif::ProgressBar;
