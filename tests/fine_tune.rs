@@ -1,5 +1,7 @@
 //! `litevla fine-tune` end to end on the tiny scaffold and synthesized demonstrations.
 
+mod common;
+
 use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use litevla::sim::synth::{synthesize, SynthOptions};
 use litevla::train::{fine_tune, Recipe};
@@ -128,24 +130,12 @@ fn resume_after_kill_continues_from_the_checkpoint_to_the_uninterrupted_result()
         args.push("--set".into());
         args.push(set);
     }
-    let mut child = std::process::Command::new(bin)
-        .args(&args)
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
     let killed = s.root.join("killed");
     let ck = killed.join("checkpoint-000004");
-    let t0 = std::time::Instant::now();
-    while !ck.exists() {
-        assert!(t0.elapsed().as_secs() < 300, "no checkpoint appeared");
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended before the kill"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(10));
-    }
-    child.kill().unwrap(); // SIGKILL on Unix: no cleanup runs.
-    child.wait().unwrap();
+    assert!(
+        common::kill_when(&args, &killed, |_| ck.exists()),
+        "the run ended before the kill"
+    );
     assert!(!killed.join("checkpoint-000012").exists());
     // The newest checkpoint (the run may have passed step 4 before the kill landed).
     let resumed_at: u64 = std::fs::read_dir(&killed)

@@ -1,6 +1,8 @@
 //! `litevla pretrain` end to end on the tiny scaffold: resume after kill -9, and the inputs
 //! that must fail before any training.
 
+mod common;
+
 use litevla::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
 use litevla::pretrain::{pretrain, PretrainRecipe};
 use std::path::{Path, PathBuf};
@@ -79,24 +81,11 @@ fn resume_after_kill_reaches_the_uninterrupted_loss_at_the_same_step() {
 
     let killed = tmp.path().join("killed");
     let args = args_of(sets(&base, &killed, &extra));
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(&args)
-        .stderr(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
     let ck = killed.join("checkpoint-000002");
-    let t0 = std::time::Instant::now();
-    while !ck.exists() {
-        assert!(t0.elapsed().as_secs() < 300, "no checkpoint appeared");
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended before the kill"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
-    child.kill().unwrap(); // SIGKILL on Unix: no cleanup runs.
-    child.wait().unwrap();
+    assert!(
+        common::kill_when(&args, &killed, |_| ck.exists()),
+        "the run ended before the kill"
+    );
     assert!(!killed.join("model").exists(), "killed after the end");
     let mut resume = args.clone();
     resume.push("--resume".into());

@@ -6,6 +6,7 @@
 mod common;
 
 use candle_core::quantized::gguf_file::Content;
+use common::kill_when;
 use indicatif::ProgressBar;
 use litevla::action::contract::{ActionContract, CodecRequest, Interval, CONTRACT_FILE};
 use litevla::artifact::{manifest_path, Manifest, PairCheck};
@@ -16,7 +17,6 @@ use std::fmt::Debug;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
 
 fn litevla<S: AsRef<OsStr>>(args: &[S]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_litevla"))
@@ -369,31 +369,6 @@ fn a_signed_record_verifies_and_any_tampering_is_refused() {
     let text = f.path("export0/tb-q4_k_m.gguf");
     let key = ["--release", p(&rec), "--public-key", p(&public)];
     refused(&bench(&text, &key), &sig);
-}
-
-/// Spawns `args`, SIGKILLs it as soon as `ready(dir)` holds (polling), and returns whether the
-/// kill landed while it was still running.
-fn kill_when(args: &[&str], dir: &Path, ready: impl Fn(&Path) -> bool) -> bool {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .env("RAYON_NUM_THREADS", "2")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    loop {
-        if child.try_wait().unwrap().is_some() {
-            return false;
-        }
-        if ready(dir) || t0.elapsed() > Duration::from_secs(120) {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
-    child.kill().unwrap(); // SIGKILL on Unix
-    child.wait().unwrap();
-    true
 }
 
 /// A kill point: which file name (export) or folder state (merge) to kill at.

@@ -142,11 +142,19 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
                 &report,
                 Some((decisions.0.as_slice(), decisions.1.as_slice())),
             )?;
-            let (path, sig) = crate::release::write(&record, &out, key.as_ref())?;
             print_summary(&report, &out);
-            println!("release record: {}", path.display());
-            if let Some(s) = sig {
-                println!("signature: {}", s.display());
+            match record {
+                Some(record) => {
+                    let (path, sig) = crate::release::write(&record, &out, key.as_ref())?;
+                    println!("release record: {}", path.display());
+                    if let Some(s) = sig {
+                        println!("signature: {}", s.display());
+                    }
+                }
+                None => {
+                    crate::release::clear(&out)?;
+                    println!("no release record: the candidate is a checkpoint, not a GGUF pair");
+                }
             }
             Ok(if report.verdict.pass {
                 ExitCode::SUCCESS
@@ -180,11 +188,12 @@ fn frames_and_bar(
     Ok((frames, bar))
 }
 
-/// A verdict: the report, both policies' decisions, the release record, the signing key.
+/// A verdict: the report, both policies' decisions, the release record (GGUF candidates only),
+/// the signing key.
 type Gated = (
     Report,
     crate::validate::Pair,
-    crate::release::ReleaseRecord,
+    Option<crate::release::ReleaseRecord>,
     Option<ed25519_dalek::SigningKey>,
 );
 
@@ -229,7 +238,12 @@ fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyh
         stride: a.stride,
         max_frames: a.max_frames,
     };
-    let record = release_record(&out.0, &specs, &judged)?;
+    // A record binds a verdict to the GGUF pair that ships; a checkpoint candidate has none.
+    let record = if specs.candidate.is_gguf() {
+        Some(release_record(&out.0, &specs, &judged)?)
+    } else {
+        None
+    };
     Ok((out.0, out.1, record, key))
 }
 

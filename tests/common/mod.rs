@@ -72,3 +72,34 @@ pub fn line(dir: &Path, n: usize) -> String {
     let body = std::fs::read_to_string(dir.join("frames.jsonl")).unwrap();
     body.lines().nth(n - 1).unwrap().to_string()
 }
+
+/// Spawns `litevla ARGS`, SIGKILLs it as soon as `ready(dir)` holds (polling; no cleanup runs
+/// in the child), and returns whether the kill landed while it was still running. After 300 s
+/// it kills anyway, and the caller's checks of what was left then fail.
+pub fn kill_when<S: AsRef<std::ffi::OsStr>>(
+    args: &[S],
+    dir: &Path,
+    ready: impl Fn(&Path) -> bool,
+) -> bool {
+    use std::time::{Duration, Instant};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+        .args(args)
+        .env("RAYON_NUM_THREADS", "2")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        if ready(dir) || t0.elapsed() > Duration::from_secs(300) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    true
+}
