@@ -267,8 +267,9 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     a_failing_gate_makes_the_demo_exit_1(&out);
 }
 
-/// sha256 of a file, or of a folder as the run manifest defines it (each file's path
-/// relative to the folder, then its bytes, in path order): computed here with sha2 directly.
+/// sha256 of a file, or of a folder as the run manifest defines it (the sha256 of its
+/// `sha256sum` listing: "<hex>  <path relative to the folder>" per file, sorted by path):
+/// computed here with sha2 directly.
 fn sha256(path: &Path) -> String {
     use sha2::{Digest, Sha256};
     fn files(p: &Path, out: &mut Vec<std::path::PathBuf>) {
@@ -280,15 +281,25 @@ fn sha256(path: &Path) -> String {
             files(&e.unwrap().path(), out);
         }
     }
+    let hex = |bytes: &[u8]| format!("{:x}", Sha256::digest(bytes));
+    if path.is_file() {
+        return hex(&std::fs::read(path).unwrap());
+    }
     let mut all = Vec::new();
     files(path, &mut all);
-    all.sort();
-    let mut h = Sha256::new();
-    for f in all {
-        h.update(f.strip_prefix(path).unwrap().to_string_lossy().as_bytes());
-        h.update(std::fs::read(&f).unwrap());
-    }
-    format!("{:x}", h.finalize())
+    let mut rows: Vec<(String, String)> = all
+        .iter()
+        .map(|f| {
+            let rel = f.strip_prefix(path).unwrap().to_string_lossy().into_owned();
+            (rel, hex(&std::fs::read(f).unwrap()))
+        })
+        .collect();
+    rows.sort();
+    let listing: String = rows
+        .iter()
+        .map(|(rel, h)| format!("{h}  {rel}\n"))
+        .collect();
+    hex(listing.as_bytes())
 }
 
 /// Every hash in demo.json (each stage's inputs and outputs) and in each export manifest
