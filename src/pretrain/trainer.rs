@@ -165,15 +165,7 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
             .collect::<candle_core::Result<_>>()?;
         clip(&mut g, recipe.optimizer.max_grad_norm)?;
         opt.step(&plain, &g, lr, &recipe.optimizer)?;
-        state.step += 1;
-        state.losses.push((state.step, last_loss));
-        let elapsed = t_train.elapsed().as_secs_f64();
-        let fps = ((state.step - start_step) as usize * t.batch_size) as f64 / elapsed.max(1e-9);
-        bar.set_position(state.step);
-        bar.set_message(format!("loss {last_loss:.4} lr {lr:.2e} {fps:.2} frames/s"));
-        let mut row = serde_json::json!({
-            "step": state.step, "loss": last_loss, "lr": lr, "frames_per_s": fps,
-        });
+        let mut row = state.record_step(last_loss, lr, (start_step, t.batch_size), t_train, &bar);
         let is_last = state.step == total;
         let every = |n: u64| n > 0 && state.step.is_multiple_of(n);
         if every(t.eval_every) || is_last {

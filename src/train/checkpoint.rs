@@ -25,6 +25,28 @@ pub(crate) struct TrainState {
     pub(crate) losses: Vec<(u64, f64)>,
 }
 
+impl TrainState {
+    /// After an optimizer step: counts it, records its loss, moves the bar (loss, lr, frames/s
+    /// since this run started at `start_step`, `per_step` frames a step) and returns the
+    /// metrics row, for the caller to extend with its evaluation.
+    pub(crate) fn record_step(
+        &mut self,
+        loss: f64,
+        lr: f64,
+        (start_step, per_step): (u64, usize),
+        since: std::time::Instant,
+        bar: &ProgressBar,
+    ) -> serde_json::Value {
+        self.step += 1;
+        self.losses.push((self.step, loss));
+        let frames = (self.step - start_step) as usize * per_step;
+        let fps = frames as f64 / since.elapsed().as_secs_f64().max(1e-9);
+        bar.set_position(self.step);
+        bar.set_message(format!("loss {loss:.4} lr {lr:.2e} {fps:.1} frames/s"));
+        serde_json::json!({ "step": self.step, "loss": loss, "lr": lr, "frames_per_s": fps })
+    }
+}
+
 /// `metrics.jsonl`, truncated on resume to the rows up to the checkpoint's step.
 pub(crate) struct MetricsLog {
     path: PathBuf,

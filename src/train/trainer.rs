@@ -189,16 +189,8 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
         let (mut grads, loss) = accumulated_grads(&lm, &vars, &micro, level)?;
         clip(&mut grads, recipe.optimizer.max_grad_norm)?;
         opt.step(&vars, &grads, lr, &recipe.optimizer)?;
-        state.step += 1;
         last_loss = loss;
-        state.losses.push((state.step, last_loss));
-        let elapsed = t_train.elapsed().as_secs_f64();
-        let fps = ((state.step - start_step) as usize * per_step) as f64 / elapsed.max(1e-9);
-        bar.set_position(state.step);
-        bar.set_message(format!("loss {last_loss:.4} lr {lr:.2e} {fps:.1} frames/s"));
-        let mut row = serde_json::json!({
-            "step": state.step, "loss": last_loss, "lr": lr, "frames_per_s": fps,
-        });
+        let mut row = state.record_step(loss, lr, (start_step, per_step), t_train, &bar);
         let is_last = state.step == total;
         let every = |n: u64| n > 0 && state.step.is_multiple_of(n);
         if every(recipe.train.eval_every) || is_last {
