@@ -6,6 +6,9 @@ pub mod manifest;
 
 pub use manifest::{Manifest, OutputFile, PairCheck, TensorRow};
 
+/// GGUF key holding the whole action contract: export writes it, the runtime reads it.
+pub const CONTRACT_KEY: &str = "litevla.contract.json";
+
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};

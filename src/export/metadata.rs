@@ -302,7 +302,7 @@ pub fn contract(c: &ActionContract) -> Meta {
         crate::action::contract::CodecSpec::Text(_) => "text",
     };
     vec![
-        ("litevla.contract.json".into(), s(&c.to_json())),
+        (crate::artifact::CONTRACT_KEY.into(), s(&c.to_json())),
         (
             "litevla.contract.version".into(),
             Value::U32(c.contract_version),

@@ -477,7 +477,7 @@ mod tests {
         }
         let c = read_content(&seeds.join("gguf_metadata/text.gguf")).unwrap();
         assert_eq!(tensor_rows(&c).len(), 3);
-        let json = c.metadata[crate::runtime::llama::CONTRACT_KEY]
+        let json = c.metadata[crate::artifact::CONTRACT_KEY]
             .to_string()
             .unwrap();
         ActionContract::from_json(json, "text.gguf").unwrap();

@@ -17,8 +17,7 @@ use std::ptr::NonNull;
 use std::sync::Once;
 use std::time::{Duration, Instant};
 
-/// GGUF key holding the whole action contract (written by `litevla export`).
-pub const CONTRACT_KEY: &str = "litevla.contract.json";
+pub use crate::artifact::CONTRACT_KEY;
 const CHAT_TEMPLATE_KEY: &str = "tokenizer.chat_template";
 
 /// `llama_backend_init` once per process (it only sets up ggml's tables; never freed), with
