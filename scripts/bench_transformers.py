@@ -9,8 +9,10 @@ rules (`pixel_stack`) and the prompt by its tile layout (`image_block`). Runs on
 4.x (the fixtures' 4.54.1) and 5.x (what a user installs today); the JSON line names the
 versions. Greedy, exactly --max-new-tokens tokens (the codec's answer
 length). Prints one JSON line:
-{"runs_ms": [...], "vision_ms": median, "prompt_tokens": N, "new_tokens": N, "images": 2,
- "transformers": V, "torch": V}.
+{"runs_ms": [...], "vision_ms": [...], "prefill_ms": [...], "decode_ms_per_token": [...],
+ "prompt_tokens": N, "new_tokens": N, "images": 2, "transformers": V, "torch": V}
+(per run: the vision tower's forward; generate's first forward pass less the vision; the mean
+of its later forward passes, one token each).
 """
 
 import argparse
@@ -111,19 +113,27 @@ def main():
     chat = processor.apply_chat_template(messages, add_generation_prompt=True)
     n = args.max_new_tokens
 
-    vision_ms = []
+    # Stage timers (milliseconds, this run): the vision tower's forward, and every forward
+    # pass of the whole model (generate's first is the prefill, vision included; each later
+    # one decodes one token).
+    vision_ms, forward_ms = [], []
 
-    def vision_hook(_module, _inputs, _output):
-        vision_ms.append((time.perf_counter() - vision_start[0]) * 1e3)
+    def timer(into):
+        start = [0.0]
+        pre = lambda *_: start.__setitem__(0, time.perf_counter())
+        post = lambda *_: into.append((time.perf_counter() - start[0]) * 1e3)
+        return pre, post
 
-    vision_start = [0.0]
-    model.model.vision_model.register_forward_pre_hook(
-        lambda *_: vision_start.__setitem__(0, time.perf_counter())
-    )
-    model.model.vision_model.register_forward_hook(vision_hook)
+    for module, into in [(model.model.vision_model, vision_ms), (model, forward_ms)]:
+        pre, post = timer(into)
+        module.register_forward_pre_hook(pre)
+        module.register_forward_hook(post)
 
     runs, prompt_tokens, new_tokens = [], 0, 0
+    stages = {"vision_ms": [], "prefill_ms": [], "decode_ms_per_token": []}
     for i in range(args.warmup + args.runs):
+        vision_ms.clear()
+        forward_ms.clear()
         t0 = time.perf_counter()
         image = Image.open(args.image).convert("RGB")
         pixels, rows, cols = pixel_stack(image, tile, ip.rescale_factor, ip.image_mean, ip.image_std)
@@ -138,12 +148,17 @@ def main():
         new_tokens = out.shape[1] - prompt_tokens
         if i >= args.warmup:
             runs.append(dt)
+            vision = sum(vision_ms)
+            stages["vision_ms"].append(vision)
+            stages["prefill_ms"].append(forward_ms[0] - vision)
+            later = forward_ms[1:]
+            stages["decode_ms_per_token"].append(statistics.mean(later) if later else 0.0)
     images = pixels.shape[0]
     print(
         json.dumps(
             {
                 "runs_ms": runs,
-                "vision_ms": statistics.median(vision_ms[args.warmup:]),
+                **stages,
                 "prompt_tokens": prompt_tokens,
                 "new_tokens": new_tokens,
                 "images": images,

@@ -10,6 +10,7 @@ pub mod error;
 pub mod export;
 pub mod fsutil;
 pub mod import;
+pub mod llama_backend;
 pub mod model;
 pub mod plot;
 pub mod policy;

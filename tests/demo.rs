@@ -259,11 +259,13 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     assert_eq!(json(&report.join("report.json"))["verdict"]["pass"], false);
 
     validate_flags_reach_the_gate(tmp.path(), &out);
-    sim_cli_reproduces_the_demo_expert_row(tmp.path(), &out);
+    sim_cli_reproduces_the_demo_rows(tmp.path(), &out);
     sensitivity_promotes_tensors_until_the_gate_passes(tmp.path(), &out);
     // The checks below change the demo folder: they come last.
     recorded_hashes_are_the_files(&out);
     a_missing_output_reruns_only_its_stage(&out);
+    a_changed_val_frame_reruns_its_consumers_only(&out);
+    force_reruns_every_stage_to_the_same_bytes(&out, &m);
     a_failing_gate_makes_the_demo_exit_1(&out);
 }
 
@@ -413,6 +415,93 @@ fn a_missing_output_reruns_only_its_stage(out: &Path) {
         bench["outputs"]["reports/bench.json"].as_str().unwrap(),
         sha256(&out.join("reports/bench.json"))
     );
+}
+
+/// The dataset changed under a stage that considers it current (two different held-out
+/// frames swapped, recorded as synthesize's output, as when a user brings their own data):
+/// every stage that reads the dataset reruns (fine-tune, the three validates, bench). The
+/// fine-tune trains on the train split only, so its adapter and contract come out byte-equal
+/// and nothing downstream of them (merge, the exports, sim) reruns.
+fn a_changed_val_frame_reruns_its_consumers_only(out: &Path) {
+    let data = out.join("data/demo");
+    let splits = json(&data.join("splits.json"));
+    let val: Vec<u64> = splits["val"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_u64().unwrap())
+        .collect();
+    let frames = std::fs::read_to_string(data.join("frames.jsonl")).unwrap();
+    let images: Vec<std::path::PathBuf> = frames
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|r| val.contains(&r["episode"].as_u64().unwrap()))
+        .map(|r| data.join(r["image"].as_str().unwrap()))
+        .collect();
+    // The first held-out frame and the first one that differs from it (a robot that has not
+    // moved yet, or a stop task, sees the same picture for many steps).
+    let a = &images[0];
+    let bytes_a = std::fs::read(a).unwrap();
+    let (b, bytes_b) = images[1..]
+        .iter()
+        .map(|p| (p, std::fs::read(p).unwrap()))
+        .find(|(_, bytes)| *bytes != bytes_a)
+        .expect("two different held-out frames");
+    std::fs::write(a, &bytes_b).unwrap();
+    std::fs::write(b, &bytes_a).unwrap();
+    record_output(out, "synthesize", "data/demo");
+    let before = json(&out.join("demo.json"));
+    let (ran, m) = rerun(out, &[]);
+    assert_eq!(
+        ran,
+        [
+            "fine-tune",
+            "validate f32",
+            "validate q8_0",
+            "validate q4_k_m",
+            "bench"
+        ]
+    );
+    let outputs = |m: &serde_json::Value, name: &str| {
+        m["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == name)
+            .unwrap()["outputs"]
+            .clone()
+    };
+    for rel in ["checkpoints/demo/adapter", "checkpoints/demo/contract.json"] {
+        assert_eq!(
+            outputs(&m, "fine-tune")[rel],
+            outputs(&before, "fine-tune")[rel],
+            "{rel}: training read a held-out frame"
+        );
+    }
+}
+
+/// `--force` reruns every stage, even with nothing changed; the deterministic ones (all but
+/// the timed reports) write the same bytes as the first run.
+fn force_reruns_every_stage_to_the_same_bytes(out: &Path, first: &serde_json::Value) {
+    let (ran, m) = rerun(out, &["--force"]);
+    let all: Vec<&str> = first["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(ran, all);
+    for (a, b) in first["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(m["stages"].as_array().unwrap())
+    {
+        let name = a["name"].as_str().unwrap();
+        if ["scaffold", "synthesize", "merge"].contains(&name) || name.starts_with("export") {
+            assert_eq!(a["outputs"], b["outputs"], "{name}");
+        }
+    }
 }
 
 /// A gate verdict that fails (the Q8_0 report marked failed, recorded as that stage's output):
@@ -565,11 +654,19 @@ fn validate_flags_reach_the_gate(tmp: &Path, out: &Path) {
 }
 
 /// `litevla sim` from the command line on the demo's world (`--data`), seed and episode count
-/// at 0 ms reproduces the demo's own expert row (the closed loop runs on simulated time).
-fn sim_cli_reproduces_the_demo_expert_row(tmp: &Path, out: &Path) {
+/// at 0 ms reproduces the demo's own rows: the expert, and the two policies given with
+/// `--policy` (the merged checkpoint in candle, the Q4_K_M GGUF in llama.cpp; the closed loop
+/// runs on simulated time, so both engines are deterministic here).
+fn sim_cli_reproduces_the_demo_rows(tmp: &Path, out: &Path) {
     let report = tmp.join("sim-cli");
+    let merged = out.join("checkpoints/demo-merged");
+    let q4 = out.join("export/demo-q4_k_m.gguf");
     let run = litevla(&[
         "sim",
+        "--policy",
+        merged.to_str().unwrap(),
+        "--policy",
+        q4.to_str().unwrap(),
         "--data",
         out.join("data/demo").to_str().unwrap(),
         "--episodes",
@@ -588,18 +685,26 @@ fn sim_cli_reproduces_the_demo_expert_row(tmp: &Path, out: &Path) {
         String::from_utf8_lossy(&run.stderr)
     );
     let demo = json(&out.join("reports/sim/sim.json"));
-    let want = demo
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|r| r["policy"] == "expert" && r["latency_ms"] == 0)
-        .expect("the demo's expert row at 0 ms")
-        .clone();
     let cli = json(&report.join("sim.json"));
     let cli = cli.as_array().unwrap();
-    assert_eq!(cli.len(), 1, "{cli:?}");
-    assert_eq!(cli[0]["policy"], "expert");
-    assert_eq!(cli[0]["summary"], want["summary"]);
+    let names: Vec<&str> = cli.iter().map(|r| r["policy"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        ["expert", merged.to_str().unwrap(), q4.to_str().unwrap()]
+    );
+    for (row, demo_name) in cli
+        .iter()
+        .zip(["expert", "fp32 (candle)", "q4_k_m (llama.cpp)"])
+    {
+        let want = demo
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["policy"] == demo_name && r["latency_ms"] == 0)
+            .unwrap_or_else(|| panic!("the demo's {demo_name} row at 0 ms"));
+        assert_eq!(row["latency_ms"], 0);
+        assert_eq!(row["summary"], want["summary"], "{demo_name}");
+    }
     assert!(stdout.contains("| expert | 0 ms |"), "{stdout}");
 }
 

@@ -363,8 +363,17 @@ fn bench_fixture(name: &str) -> PathBuf {
 #[test]
 fn the_stock_cli_log_parses_to_its_prompt_eval_plus_eval() {
     let log = std::fs::read_to_string(bench_fixture("llama-mtmd-cli.log")).unwrap();
-    let ms = litevla::runtime::bench::parse_mtmd_cli_ms(&log);
-    assert_eq!(ms, Some(LOGGED_PROMPT_EVAL_MS + LOGGED_EVAL_MS));
+    let r = litevla::runtime::bench::parse_mtmd_cli(&log).unwrap();
+    assert_eq!(r.total_ms, LOGGED_PROMPT_EVAL_MS + LOGGED_EVAL_MS);
+    // Its two "mtmd batch encoding done in" lines (20 and 16 ms), the rest of the prompt eval,
+    // and "eval time = 1.04 ms / 2 runs".
+    let s = r.stages;
+    assert_eq!((s.encode_ms, s.encode_chunks), (36.0, 2));
+    assert!(
+        (s.prefill_ms - (LOGGED_PROMPT_EVAL_MS - 36.0)).abs() < 1e-9,
+        "{s:?}"
+    );
+    assert_eq!(s.decode_ms_per_token, LOGGED_EVAL_MS / 2.0);
 }
 
 /// `bench --peers` with both peers there: stock llama-mtmd-cli on the same pair (the real binary
@@ -417,12 +426,30 @@ fn bench_peers_measure_stock_llama_mtmd_cli_and_transformers() {
         assert!(stdout.contains(&format!("peer {name}: median")), "{stdout}");
         med
     };
+    // Each peer's own stage split, and ours / peer per stage from our stage medians.
+    let stages = |p: &serde_json::Value| {
+        let st = &p["stages"];
+        assert_eq!(st["encode_chunks"], 2, "both image chunks: {p}");
+        for k in ["encode_ms", "prefill_ms", "decode_ms_per_token"] {
+            assert!(st[k].as_f64().unwrap() > 0.0, "{k}: {p}");
+        }
+        let enc = r["stages"]["encode_ms"].as_f64().unwrap();
+        let got = p["stage_ratios"]["encode"].as_f64().unwrap();
+        assert!(
+            (got - enc / st["encode_ms"].as_f64().unwrap()).abs() <= 1e-9 * got,
+            "{p}"
+        );
+        assert!(stdout.contains("  its stages (ms): encode"), "{stdout}");
+    };
     let mtmd = check(&peers[0], "llama-mtmd-cli");
+    stages(&peers[0]);
     if real.is_none() {
         assert_eq!(mtmd, LOGGED_PROMPT_EVAL_MS + LOGGED_EVAL_MS);
+        assert_eq!(peers[0]["stages"]["encode_ms"].as_f64(), Some(36.0));
     }
     if python.is_some() {
         assert!(check(&peers[1], "transformers-fp32") > 0.0);
+        stages(&peers[1]);
         let note = peers[1]["note"].as_str().unwrap();
         assert!(note.contains(f.checkpoint.to_str().unwrap()), "{note}");
     }

@@ -2,9 +2,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use litevla::action::{
-    ActionCodec, ActionContract, CodecKind, CodecRequest, Interval, Vocab,
-};
+use litevla::action::{ActionCodec, ActionContract, CodecKind, CodecRequest, Interval, Vocab};
 use std::sync::LazyLock;
 
 /// SmolVLM-shaped ids: ASCII characters at their byte, `<global-img>` at 49152,
@@ -37,7 +35,10 @@ static CODECS: LazyLock<Vec<Box<dyn ActionCodec + Send + Sync>>> = LazyLock::new
     [CodecKind::Bins, CodecKind::Text]
         .into_iter()
         .map(|kind| {
-            let req = CodecRequest { kind, ..Default::default() };
+            let req = CodecRequest {
+                kind,
+                ..Default::default()
+            };
             ActionContract::build(&SmolLikeVocab, &req, limits, Some(q))
                 .and_then(|c| c.codec())
                 .expect("codec builds")
@@ -51,7 +52,11 @@ fuzz_target!(|data: &[u8]| {
         .chunks(2)
         .map(|c| {
             let v = u16::from_le_bytes([c[0], *c.get(1).unwrap_or(&0)]) as u32;
-            if v & 0x8000 != 0 { 48_890 + v % 400 } else { v % 128 }
+            if v & 0x8000 != 0 {
+                48_890 + v % 400
+            } else {
+                v % 128
+            }
         })
         .collect();
     for codec in CODECS.iter() {
@@ -60,7 +65,9 @@ fuzz_target!(|data: &[u8]| {
             let lim = &codec.contract().limits;
             assert!((lim[0].min..=lim[0].max).contains(&a.linear_x), "{a:?}");
             assert!((lim[1].min..=lim[1].max).contains(&a.angular_z), "{a:?}");
-            codec.parse(&codec.encode(a)).expect("re-encoded answer parses");
+            codec
+                .parse(&codec.encode(a))
+                .expect("re-encoded answer parses");
         }
         let (action, refusal) = codec.decide(&tokens);
         if refusal.is_some() {

@@ -37,7 +37,7 @@ pub fn run(args: FidelityArgs) -> anyhow::Result<ExitCode> {
             .progress_chars("=> "),
     );
     let candidates: Vec<&std::path::Path> = args.candidate.iter().map(PathBuf::as_path).collect();
-    let report = crate::runtime::llama::with_llama_log_errors_only(|| {
+    let report = crate::llama_backend::with_llama_log_errors_only(|| {
         measure(&args.reference, &candidates, &prompts, threads, &bar)
     })
     .with_context(|| format!("fidelity against {}", args.reference.display()))?;

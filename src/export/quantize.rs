@@ -144,7 +144,7 @@ pub fn quantize(
         type_: sys::GGML_TYPE_COUNT,
     });
     // The quantizer's per-tensor log goes to tracing (visible with -v), not to stderr.
-    crate::runtime::llama::init_backend();
+    crate::llama_backend::init_backend();
     // SAFETY: plain C calls; every pointer (paths, patterns, table) outlives the call, and the
     // params struct comes from llama.cpp's own defaults.
     let rc = unsafe {

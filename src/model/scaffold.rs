@@ -538,13 +538,51 @@ fn write_weights(cfg: &Idefics3Config, path: &Path, spec: &ScaffoldSpec<'_>) -> 
         metadata.insert("litevla.init".into(), scheme.name().into());
     }
 
-    safetensors::tensor::serialize_to_file(tensors, Some(metadata), path).map_err(|e| {
+    safetensors::tensor::serialize_to_file(tensors, Some(metadata.clone()), path).map_err(|e| {
         Error::Tensor {
             path: path.display().to_string(),
             name: "*".into(),
             msg: e.to_string(),
         }
-    })
+    })?;
+    sort_metadata_in_place(path, &metadata)
+}
+
+/// safetensors writes `__metadata__` first in the header, in HashMap order, which changes from
+/// process to process once there are two keys. Rewrites that object with sorted keys in place:
+/// the same pairs reordered have the same length, so the header and every tensor offset stay
+/// as they are, and the same scaffold gives the same bytes.
+fn sort_metadata_in_place(path: &Path, metadata: &HashMap<String, String>) -> Result<()> {
+    use std::io::{Read, Seek, SeekFrom, Write};
+    if metadata.len() < 2 {
+        return Ok(());
+    }
+    let sorted: std::collections::BTreeMap<_, _> = metadata.iter().collect();
+    let prefix = "{\"__metadata__\":";
+    let object = serde_json::to_string(&sorted).expect("a string map serializes");
+    let io = |e| Error::io(path, e);
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)
+        .map_err(io)?;
+    let at = 8 + prefix.len();
+    let mut head = vec![0u8; at + object.len() + 1];
+    f.read_exact(&mut head).map_err(io)?;
+    // What is there must be the same pairs in some order, followed by the tensors.
+    let found: Option<HashMap<String, String>> = head[8..]
+        .starts_with(prefix.as_bytes())
+        .then(|| serde_json::from_slice(&head[at..at + object.len()]).ok())
+        .flatten();
+    if found.as_ref() != Some(metadata) || !matches!(head[at + object.len()], b',' | b'}') {
+        return Err(Error::Tensor {
+            path: path.display().to_string(),
+            name: "__metadata__".into(),
+            msg: "the safetensors header does not start with the metadata written".into(),
+        });
+    }
+    f.seek(SeekFrom::Start(at as u64)).map_err(io)?;
+    f.write_all(object.as_bytes()).map_err(io)
 }
 
 /// Keys of SmolVLM-256M-Instruct's `config.json` that transformers does not need but the real
@@ -962,6 +1000,40 @@ mod tests {
         ] {
             assert_eq!(fan.init(get(name)), get(name).init, "{name}");
         }
+    }
+
+    /// Two metadata keys (`--init fan-in`): the same scaffold twice gives the same bytes, with
+    /// the metadata in sorted order (safetensors alone writes HashMap order).
+    #[test]
+    fn fan_in_scaffold_is_byte_deterministic() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str| {
+            let out = dir.path().join(name);
+            let bar = ProgressBar::hidden();
+            write_scaffold_with(
+                Preset::Tiny,
+                &out,
+                0,
+                WeightDtype::F32,
+                InitScheme::FanIn,
+                &bar,
+                false,
+            )
+            .unwrap();
+            std::fs::read(out.join("model.safetensors")).unwrap()
+        };
+        let runs: Vec<Vec<u8>> = (0..4).map(|i| write(&format!("s{i}"))).collect();
+        assert!(runs.iter().all(|r| r == &runs[0]));
+        let n = u64::from_le_bytes(runs[0][..8].try_into().unwrap()) as usize;
+        let header = std::str::from_utf8(&runs[0][8..8 + n]).unwrap();
+        assert!(
+            header.starts_with(r#"{"__metadata__":{"format":"pt","litevla.init":"fan-in"},"#),
+            "{}",
+            &header[..80]
+        );
+        // Readers still find every tensor where the header says.
+        let st = safetensors::SafeTensors::deserialize(&runs[0]).unwrap();
+        assert_eq!(st.len(), tensor_inventory(&Preset::Tiny.config()).len());
     }
 
     #[test]

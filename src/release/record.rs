@@ -106,11 +106,6 @@ impl ReleaseRecord {
         Ok(r)
     }
 
-    pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        Self::from_json_slice(&bytes, &path.display().to_string())
-    }
-
     /// The canonical bytes: pretty JSON with every object's keys sorted, and a final newline.
     pub fn to_json(&self) -> String {
         // serde_json's Value map is ordered by key (no `preserve_order` feature here).
@@ -232,6 +227,49 @@ pub(crate) mod tests {
         sorted.sort();
         assert_eq!(top, sorted);
         assert!(json.ends_with("}\n"));
+    }
+
+    /// The committed fuzz seeds stay valid records in canonical form (fuzz/seeds/release_record).
+    #[test]
+    fn fuzz_seeds_load() {
+        let seeds = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/release_record");
+        for (name, verdict) in [("pass.json", Verdict::Pass), ("fail.json", Verdict::Fail)] {
+            let bytes = std::fs::read(seeds.join(name)).unwrap();
+            let r = ReleaseRecord::from_json_slice(&bytes, name).unwrap();
+            assert_eq!(r.verdict, verdict);
+            assert_eq!(
+                r.to_json().as_bytes(),
+                bytes.as_slice(),
+                "{name} is canonical"
+            );
+        }
+        // OpenSSL made the key and the signature (docs/fuzzing.md): they verify in ours.
+        let record = seeds.join("pass.json");
+        let key = crate::release::sign::load_verifying_key(&seeds.join("key.pub.pem")).unwrap();
+        crate::release::sign::verify_file(&record, &key).unwrap();
+    }
+
+    /// Found by the release_record fuzz target (its input is the seed `long-float.json`): a
+    /// figure whose shortest form has 17 digits read back 1 ulp off without serde_json's
+    /// `float_roundtrip`, so a record's canonical bytes were not a fixed point.
+    #[test]
+    fn canonical_bytes_are_a_fixed_point_for_17_digit_floats() {
+        let mut r = sample();
+        r.figures
+            .max_abs
+            .insert("linear_x".into(), 0.41333333333333333);
+        let json = r.to_json();
+        assert!(json.contains("0.41333333333333333"), "{json}");
+        let back = ReleaseRecord::from_json_slice(json.as_bytes(), "x").unwrap();
+        assert_eq!(back, r);
+        let seed =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/release_record/long-float.json");
+        let parsed = ReleaseRecord::from_json_slice(&std::fs::read(seed).unwrap(), "seed").unwrap();
+        let once = parsed.to_json();
+        let twice = ReleaseRecord::from_json_slice(once.as_bytes(), "x")
+            .unwrap()
+            .to_json();
+        assert_eq!(once, twice);
     }
 
     #[test]

@@ -81,8 +81,13 @@ pub fn load_signing_key(path: &Path) -> Result<SigningKey> {
 }
 
 pub fn load_verifying_key(path: &Path) -> Result<VerifyingKey> {
-    VerifyingKey::from_public_key_pem(&read_text(path)?)
-        .map_err(|e| bad_key(path, "public (SubjectPublicKeyInfo)", e))
+    parse_verifying_key(&read_text(path)?, path)
+}
+
+/// A public key from the PEM text of the file at `origin` (named in the error).
+pub fn parse_verifying_key(pem: &str, origin: &Path) -> Result<VerifyingKey> {
+    VerifyingKey::from_public_key_pem(pem)
+        .map_err(|e| bad_key(origin, "public (SubjectPublicKeyInfo)", e))
 }
 
 /// Signs the bytes of `record` and writes the signature to [`sig_path`]; returns that path.
@@ -97,20 +102,38 @@ pub fn sign_file(record: &Path, key: &SigningKey) -> Result<PathBuf> {
 /// Checks `record`'s signature with `key`: an error naming the record or the signature file
 /// when it is missing, malformed, or not over these bytes by this key.
 pub fn verify_file(record: &Path, key: &VerifyingKey) -> Result<()> {
+    let bytes = std::fs::read(record).map_err(|e| Error::io(record, e))?;
+    verify_bytes(record, &bytes, key)
+}
+
+/// Checks that [`sig_path`]`(record)` holds `key`'s signature over `bytes` (the record's
+/// contents, read once by the caller so that the bytes checked are the bytes it parses).
+pub fn verify_bytes(record: &Path, bytes: &[u8], key: &VerifyingKey) -> Result<()> {
     let path = sig_path(record);
     let sig = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-    let sig: [u8; 64] = sig.as_slice().try_into().map_err(|_| Error::Integrity {
-        path: path.display().to_string(),
+    check_signature(bytes, &sig, key, record, &path)
+}
+
+/// `sig` (the raw 64 bytes of the file at `sig_origin`) is `key`'s signature over `bytes`
+/// (the record at `origin`); else an error naming the file at fault.
+pub fn check_signature(
+    bytes: &[u8],
+    sig: &[u8],
+    key: &VerifyingKey,
+    origin: &Path,
+    sig_origin: &Path,
+) -> Result<()> {
+    let sig: [u8; 64] = sig.try_into().map_err(|_| Error::Integrity {
+        path: sig_origin.display().to_string(),
         msg: format!("{} bytes; an ed25519 signature is 64 raw bytes", sig.len()),
     })?;
-    let bytes = std::fs::read(record).map_err(|e| Error::io(record, e))?;
-    key.verify_strict(&bytes, &Signature::from_bytes(&sig))
+    key.verify_strict(bytes, &Signature::from_bytes(&sig))
         .map_err(|_| Error::Integrity {
-            path: record.display().to_string(),
+            path: origin.display().to_string(),
             msg: format!(
                 "the signature {} does not match this record under the given public key: the \
                  record was changed after signing, or signed with another key",
-                path.display()
+                sig_origin.display()
             ),
         })
 }

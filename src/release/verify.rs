@@ -17,10 +17,12 @@ pub struct Verified {
 /// The record at `path`, its signature checked with `public_key` when one is given, and its
 /// verdict a PASS; else an error naming the record or its signature file.
 pub fn load_checked(path: &Path, public_key: Option<&Path>) -> Result<ReleaseRecord> {
+    // One read: the bytes whose signature is checked are the bytes parsed.
+    let bytes = std::fs::read(path).map_err(|e| crate::Error::io(path, e))?;
     if let Some(k) = public_key {
-        sign::verify_file(path, &sign::load_verifying_key(k)?)?;
+        sign::verify_bytes(path, &bytes, &sign::load_verifying_key(k)?)?;
     }
-    let record = ReleaseRecord::load(path)?;
+    let record = ReleaseRecord::from_json_slice(&bytes, &path.display().to_string())?;
     record.ensure_pass(path)?;
     Ok(record)
 }

@@ -120,6 +120,33 @@ impl StageMedians {
     }
 }
 
+/// A frame's work split as a peer itself reports it (its log, or the timing hooks of
+/// scripts/bench_transformers.py), medians over its runs.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct PeerStages {
+    /// Vision encode of the whole frame, every image chunk (mtmd encodes each chunk; litevla
+    /// encodes once and feeds both chunks).
+    pub encode_ms: f64,
+    pub encode_chunks: usize,
+    /// The prompt's pass through the language model, without the encodes.
+    pub prefill_ms: f64,
+    /// One generated token's forward pass, after the first.
+    pub decode_ms_per_token: f64,
+}
+
+impl PeerStages {
+    /// Field-wise medians of `runs` (None when there are none).
+    pub fn median_of(runs: &[PeerStages]) -> Option<Self> {
+        let m = |f: fn(&PeerStages) -> f64| median(runs.iter().map(f).collect());
+        (!runs.is_empty()).then(|| Self {
+            encode_ms: m(|r| r.encode_ms),
+            encode_chunks: runs[0].encode_chunks,
+            prefill_ms: m(|r| r.prefill_ms),
+            decode_ms_per_token: m(|r| r.decode_ms_per_token),
+        })
+    }
+}
+
 /// A peer measured in the same run on the same frame.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct PeerResult {
@@ -129,7 +156,27 @@ pub struct PeerResult {
     /// ours / peer, by median.
     pub ratio: Option<f64>,
     pub runs_ms: Vec<f64>,
+    /// The peer's own stage split, when it reports one.
+    pub stages: Option<PeerStages>,
+    /// ours / peer per stage: encode (whole frame), prefill, decode per token.
+    pub stage_ratios: Option<StageRatios>,
     pub note: String,
+}
+
+/// ours / peer for each stage [`PeerStages`] holds.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct StageRatios {
+    pub encode: f64,
+    pub prefill: f64,
+    pub decode_per_token: f64,
+}
+
+/// One peer's measurement: end-to-end milliseconds per run and, when it reports them, its
+/// stage split per run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PeerRuns {
+    pub runs_ms: Vec<f64>,
+    pub stages: Vec<PeerStages>,
 }
 
 /// What was measured, and how.
@@ -214,15 +261,29 @@ impl Report {
         })
     }
 
-    /// Adds a peer, with ours / peer by median.
-    pub fn add_peer(&mut self, name: &str, runs_ms: Vec<f64>, note: String) {
-        let med = (!runs_ms.is_empty()).then(|| median(runs_ms.clone()));
+    /// Our decode per generated token after the first (the engine's decode stage runs one
+    /// forward pass per token after the prefill's).
+    pub fn decode_ms_per_token(&self) -> f64 {
+        self.stages.decode_ms / (self.tokens_mean - 1.0).max(1.0)
+    }
+
+    /// Adds a peer, with ours / peer by median, end to end and per stage.
+    pub fn add_peer(&mut self, name: &str, runs: PeerRuns, note: String) {
+        let med = (!runs.runs_ms.is_empty()).then(|| median(runs.runs_ms.clone()));
         let ours = self.end_to_end.p50_ms;
+        let stages = PeerStages::median_of(&runs.stages);
+        let stage_ratios = stages.map(|p| StageRatios {
+            encode: self.stages.encode_ms / p.encode_ms,
+            prefill: self.stages.prefill_ms / p.prefill_ms,
+            decode_per_token: self.decode_ms_per_token() / p.decode_ms_per_token,
+        });
         self.peers.push(PeerResult {
             name: name.to_string(),
             median_ms: med,
             ratio: med.map(|m| ours / m),
-            runs_ms,
+            runs_ms: runs.runs_ms,
+            stages,
+            stage_ratios,
             note,
         });
     }
@@ -268,6 +329,20 @@ impl Report {
                         p.runs_ms.len(),
                         p.note
                     );
+                    if let (Some(ps), Some(sr)) = (p.stages, p.stage_ratios) {
+                        let _ = writeln!(
+                            s,
+                            "  its stages (ms): encode {:.1} ({} chunks, {:.1} per chunk), prefill {:.1}, decode {:.2} per token; ours / peer: encode {:.2}x, prefill {:.2}x, decode {:.2}x",
+                            ps.encode_ms,
+                            ps.encode_chunks,
+                            ps.encode_ms / ps.encode_chunks.max(1) as f64,
+                            ps.prefill_ms,
+                            ps.decode_ms_per_token,
+                            sr.encode,
+                            sr.prefill,
+                            sr.decode_per_token
+                        );
+                    }
                 }
                 _ => {
                     let _ = writeln!(s, "peer {}: skipped ({})", p.name, p.note);
@@ -332,11 +407,17 @@ pub struct MtmdCliPeer<'a> {
 }
 
 impl MtmdCliPeer<'_> {
-    pub fn run(&self, work: &PeerWork<'_>) -> Result<Vec<f64>> {
-        (0..work.runs).map(|_| self.run_once(work)).collect()
+    pub fn run(&self, work: &PeerWork<'_>) -> Result<PeerRuns> {
+        let mut runs = PeerRuns::default();
+        for _ in 0..work.runs {
+            let r = self.run_once(work)?;
+            runs.runs_ms.push(r.total_ms);
+            runs.stages.push(r.stages);
+        }
+        Ok(runs)
     }
 
-    fn run_once(&self, w: &PeerWork<'_>) -> Result<f64> {
+    fn run_once(&self, w: &PeerWork<'_>) -> Result<MtmdCliRun> {
         let mut cmd = Command::new(self.binary);
         cmd.arg("-m")
             .arg(self.text)
@@ -351,7 +432,7 @@ impl MtmdCliPeer<'_> {
             cmd.arg("--no-repack");
         }
         let log = run_logged(cmd, self.binary)?;
-        parse_mtmd_cli_ms(&log).ok_or_else(|| {
+        parse_mtmd_cli(&log).ok_or_else(|| {
             Error::Invalid(format!(
                 "{}: no timing lines in its log",
                 self.binary.display()
@@ -360,31 +441,52 @@ impl MtmdCliPeer<'_> {
     }
 }
 
-/// `prompt eval time` + `eval time` from the CLI's `llama_perf_context_print`. Its prompt
-/// eval clock runs across the whole prompt, so it already holds the vision encodes that mtmd
-/// logs as "mtmd batch encoding done in N ms" (checked: their sum is within it).
-pub fn parse_mtmd_cli_ms(log: &str) -> Option<f64> {
-    let num_after = |line: &str, key: &str| -> Option<f64> {
-        let rest = &line[line.find(key)? + key.len()..];
-        rest.trim_start_matches([' ', '='])
-            .split_whitespace()
-            .next()?
-            .parse()
-            .ok()
-    };
-    let (mut encode, mut prompt, mut eval) = (0.0, None, None);
+/// One stock-CLI run, from its log.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MtmdCliRun {
+    /// `prompt eval time` + `eval time` (model load and process start excluded).
+    pub total_ms: f64,
+    pub stages: PeerStages,
+}
+
+/// A run's figures from the CLI's `llama_perf_context_print` and mtmd's per-chunk
+/// "mtmd batch encoding done in N ms". Its prompt eval clock runs across the whole prompt, so
+/// it already holds the vision encodes (checked: their sum is within it); the prefill is the
+/// rest. `eval time = X ms / N runs` is N one-token decodes.
+pub fn parse_mtmd_cli(log: &str) -> Option<MtmdCliRun> {
+    // The number after `key`, and what follows the line's next '/'.
+    fn num_after<'a>(line: &'a str, key: &str) -> Option<(f64, &'a str)> {
+        let rest = line[line.find(key)? + key.len()..].trim_start_matches([' ', '=']);
+        let v = rest.split_whitespace().next()?.parse().ok()?;
+        Some((v, &rest[rest.find('/').map_or(rest.len(), |i| i + 1)..]))
+    }
+    let (mut encode, mut chunks, mut prompt, mut eval) = (0.0, 0, None, None);
     for line in log.lines() {
-        if let Some(v) = num_after(line, "mtmd batch encoding done in") {
+        if let Some((v, _)) = num_after(line, "mtmd batch encoding done in") {
             encode += v;
-        } else if let Some(v) = num_after(line, "prompt eval time") {
+            chunks += 1;
+        } else if let Some((v, _)) = num_after(line, "prompt eval time") {
             prompt = Some(v);
-        } else if let Some(v) = num_after(line, " eval time") {
-            eval = Some(v);
+        } else if let Some((v, per)) = num_after(line, " eval time") {
+            let n: f64 = per.split_whitespace().next()?.parse().ok()?;
+            eval = Some((v, n));
         }
     }
     let prompt: f64 = prompt?;
     // Guards the claim above against a llama.cpp that times the prompt differently.
-    (encode <= prompt).then(|| prompt + eval.unwrap_or(0.0))
+    if encode > prompt {
+        return None;
+    }
+    let (eval_ms, eval_n) = eval.unwrap_or((0.0, 0.0));
+    Some(MtmdCliRun {
+        total_ms: prompt + eval_ms,
+        stages: PeerStages {
+            encode_ms: encode,
+            encode_chunks: chunks,
+            prefill_ms: prompt - encode,
+            decode_ms_per_token: if eval_n > 0.0 { eval_ms / eval_n } else { 0.0 },
+        },
+    })
 }
 
 /// HF transformers FP32 on a candle checkpoint via scripts/bench_transformers.py.
@@ -393,7 +495,7 @@ pub fn transformers_peer(
     script: &Path,
     checkpoint: &str,
     w: &PeerWork<'_>,
-) -> Result<Vec<f64>> {
+) -> Result<PeerRuns> {
     let mut cmd = Command::new(python);
     cmd.arg(script)
         .args(["--model", checkpoint, "--instruction", w.instruction])
@@ -407,10 +509,32 @@ pub fn transformers_peer(
     let last = log.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
     let v: serde_json::Value = serde_json::from_str(last)
         .map_err(|e| Error::Invalid(format!("{}: no JSON result line: {e}", script.display())))?;
-    v["runs_ms"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
-        .ok_or_else(|| Error::Invalid(format!("{}: no runs_ms in its output", script.display())))
+    let bad = |what: &str| Error::Invalid(format!("{}: no {what} in its output", script.display()));
+    let floats = |key: &str| -> Result<Vec<f64>> {
+        v[key]
+            .as_array()
+            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+            .ok_or_else(|| bad(key))
+    };
+    let runs_ms = floats("runs_ms")?;
+    let (encode, prefill, decode) = (
+        floats("vision_ms")?,
+        floats("prefill_ms")?,
+        floats("decode_ms_per_token")?,
+    );
+    let chunks = v["images"].as_u64().ok_or_else(|| bad("images"))? as usize;
+    let stages = (0..runs_ms.len())
+        .map(|i| {
+            Some(PeerStages {
+                encode_ms: *encode.get(i)?,
+                encode_chunks: chunks,
+                prefill_ms: *prefill.get(i)?,
+                decode_ms_per_token: *decode.get(i)?,
+            })
+        })
+        .collect::<Option<Vec<_>>>()
+        .ok_or_else(|| bad("stage figures for every run"))?;
+    Ok(PeerRuns { runs_ms, stages })
 }
 
 #[cfg(test)]
@@ -431,17 +555,27 @@ mod tests {
     }
 
     #[test]
-    fn mtmd_cli_timings_are_summed() {
+    fn mtmd_cli_timings_are_summed_and_split() {
         let log = "mtmd batch encoding done in 1733 ms\nmtmd batch encoding done in 1572 ms\n\
             llama_perf_context_print: prompt eval time =     312.50 ms /   150 tokens\n\
             llama_perf_context_print:        eval time =      26.00 ms /     2 runs\n";
         assert_eq!(
-            parse_mtmd_cli_ms(log),
+            parse_mtmd_cli(log),
             None,
             "encodes must lie within prompt eval"
         );
         let log = log.replace("312.50", "3651.00");
-        assert_eq!(parse_mtmd_cli_ms(&log), Some(3651.0 + 26.0));
-        assert_eq!(parse_mtmd_cli_ms("nothing"), None);
+        let r = parse_mtmd_cli(&log).unwrap();
+        assert_eq!(r.total_ms, 3651.0 + 26.0);
+        assert_eq!(
+            r.stages,
+            PeerStages {
+                encode_ms: 3305.0,
+                encode_chunks: 2,
+                prefill_ms: 3651.0 - 3305.0,
+                decode_ms_per_token: 13.0,
+            }
+        );
+        assert_eq!(parse_mtmd_cli("nothing"), None);
     }
 }

@@ -259,7 +259,7 @@ pub fn sensitivity(
     // The sweep quantizes one file per tensor and each run warns once per overridden tensor
     // (overrides it asked for): llama.cpp's log is cut to errors meanwhile.
     let r =
-        crate::runtime::llama::with_llama_log_errors_only(|| sweep(opts, frames, data, &work, bar));
+        crate::llama_backend::with_llama_log_errors_only(|| sweep(opts, frames, data, &work, bar));
     let _ = std::fs::remove_dir_all(&work);
     r
 }
