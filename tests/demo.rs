@@ -377,6 +377,26 @@ fn record_output(out: &Path, name: &str, rel: &str) {
     std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
 }
 
+/// Stage `name`'s record in a run manifest.
+fn stage<'a>(m: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    m["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .unwrap_or_else(|| panic!("no stage {name}"))
+}
+
+/// The episodes of `split` in the dataset at `data` (its splits.json).
+fn split_episodes(data: &Path, split: &str) -> Vec<u64> {
+    json(&data.join("splits.json"))[split]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_u64().unwrap())
+        .collect()
+}
+
 /// Names of the stages a `demo --quick` re-run ran (not skipped), in order.
 fn rerun(out: &Path, extra: &[&str]) -> (Vec<String>, serde_json::Value) {
     let mut args = vec!["demo", "--quick", "--out", out.to_str().unwrap()];
@@ -405,14 +425,10 @@ fn a_missing_output_reruns_only_its_stage(out: &Path) {
     let (ran, m) = rerun(out, &[]);
     assert_eq!(ran, ["bench"]);
     assert!(out.join("reports/bench.json").is_file());
-    let bench = m["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "bench")
-        .unwrap();
     assert_eq!(
-        bench["outputs"]["reports/bench.json"].as_str().unwrap(),
+        stage(&m, "bench")["outputs"]["reports/bench.json"]
+            .as_str()
+            .unwrap(),
         sha256(&out.join("reports/bench.json"))
     );
 }
@@ -424,13 +440,7 @@ fn a_missing_output_reruns_only_its_stage(out: &Path) {
 /// and nothing downstream of them (merge, the exports, sim) reruns.
 fn a_changed_val_frame_reruns_its_consumers_only(out: &Path) {
     let data = out.join("data/demo");
-    let splits = json(&data.join("splits.json"));
-    let val: Vec<u64> = splits["val"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e.as_u64().unwrap())
-        .collect();
+    let val = split_episodes(&data, "val");
     let frames = std::fs::read_to_string(data.join("frames.jsonl")).unwrap();
     let images: Vec<std::path::PathBuf> = frames
         .lines()
@@ -462,19 +472,10 @@ fn a_changed_val_frame_reruns_its_consumers_only(out: &Path) {
             "bench"
         ]
     );
-    let outputs = |m: &serde_json::Value, name: &str| {
-        m["stages"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["name"] == name)
-            .unwrap()["outputs"]
-            .clone()
-    };
     for rel in ["checkpoints/demo/adapter", "checkpoints/demo/contract.json"] {
         assert_eq!(
-            outputs(&m, "fine-tune")[rel],
-            outputs(&before, "fine-tune")[rel],
+            stage(&m, "fine-tune")["outputs"][rel],
+            stage(&before, "fine-tune")["outputs"][rel],
             "{rel}: training read a held-out frame"
         );
     }
@@ -561,13 +562,7 @@ fn validate_flags_reach_the_gate(tmp: &Path, out: &Path) {
         adapter.join("contract.json"),
     )
     .unwrap();
-    let splits = json(&data.join("splits.json"));
-    let train: Vec<u64> = splits["train"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e.as_u64().unwrap())
-        .collect();
+    let train = split_episodes(&data, "train");
     let n_train = std::fs::read_to_string(data.join("frames.jsonl"))
         .unwrap()
         .lines()

@@ -4,10 +4,13 @@
 //! when its verdict is a pass, and a signature never verifies over bytes it was not made for.
 #![no_main]
 
-use ed25519_dalek::{Signer, SigningKey};
+use ed25519_dalek::{Signer, SigningKey, VerifyingKey};
 use libfuzzer_sys::fuzz_target;
 use litevla::release::{sign, ReleaseRecord, Verdict};
 use std::path::Path;
+use std::sync::OnceLock;
+
+const RECORD: &[u8] = b"{\"verdict\": \"pass\"}\n";
 
 fuzz_target!(|data: &[u8]| {
     let origin = Path::new("fuzz/release.json");
@@ -23,14 +26,16 @@ fuzz_target!(|data: &[u8]| {
         let _ = sign::parse_verifying_key(pem, Path::new("fuzz/key.pub.pem"));
     }
     // The input as a signature file: it verifies over a record only when it is that record's
-    // signature by that key.
-    let key = SigningKey::from_bytes(&[7; 32]);
-    let record = b"{\"verdict\": \"pass\"}\n";
+    // signature by that key. Key and signature are made once, not per input.
+    static SIGNED: OnceLock<(VerifyingKey, [u8; 64])> = OnceLock::new();
+    let (key, sig) = SIGNED.get_or_init(|| {
+        let k = SigningKey::from_bytes(&[7; 32]);
+        (k.verifying_key(), k.sign(RECORD).to_bytes())
+    });
     let sig_origin = Path::new("fuzz/release.json.sig");
-    let ok = sign::check_signature(record, data, &key.verifying_key(), origin, sig_origin).is_ok();
-    assert_eq!(ok, data == key.sign(record).to_bytes().as_slice());
+    let ok = sign::check_signature(RECORD, data, key, origin, sig_origin).is_ok();
+    assert_eq!(ok, data == sig.as_slice());
     // And the input as a record under a real signature of other bytes.
-    let sig = key.sign(record).to_bytes();
-    let ok = sign::check_signature(data, &sig, &key.verifying_key(), origin, sig_origin).is_ok();
-    assert_eq!(ok, data == record.as_slice());
+    let ok = sign::check_signature(data, sig, key, origin, sig_origin).is_ok();
+    assert_eq!(ok, data == RECORD);
 });

@@ -3,7 +3,7 @@
 
 use super::policy_args::PolicyArgs;
 use crate::runtime::bench::{
-    histogram_svg, measure, transformers_peer, MtmdCliPeer, PeerRuns, PeerWork, Report, RunInfo,
+    histogram_svg, measure, transformers_peer, MtmdCliPeer, PeerWork, Report, RunInfo,
 };
 use crate::runtime::{open_policy, PolicySpec};
 use anyhow::{bail, Context, Result};
@@ -176,15 +176,11 @@ fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut
             );
             match peer.run(work) {
                 Ok(ms) => report.add_peer(cli, ms, note),
-                Err(e) => report.add_peer(cli, PeerRuns::default(), format!("failed: {e}")),
+                Err(e) => report.skip_peer(cli, format!("failed: {e}")),
             }
         }
-        (_, false) => report.add_peer(cli, PeerRuns::default(), "needs a GGUF --model".into()),
-        _ => report.add_peer(
-            cli,
-            PeerRuns::default(),
-            "no --llama-mtmd-cli binary".into(),
-        ),
+        (_, false) => report.skip_peer(cli, "needs a GGUF --model".into()),
+        _ => report.skip_peer(cli, "no --llama-mtmd-cli binary".into()),
     }
     pb.inc(1);
     let checkpoint = a.peer_checkpoint.clone().or_else(|| {
@@ -203,15 +199,11 @@ fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut
             );
             match transformers_peer(py, &script, &ck, work) {
                 Ok(ms) => report.add_peer(hf, ms, note),
-                Err(e) => report.add_peer(hf, PeerRuns::default(), format!("failed: {e}")),
+                Err(e) => report.skip_peer(hf, format!("failed: {e}")),
             }
         }
-        (None, _) => report.add_peer(hf, PeerRuns::default(), "no --python".into()),
-        (_, None) => report.add_peer(
-            hf,
-            PeerRuns::default(),
-            "no checkpoint: pass --peer-checkpoint".into(),
-        ),
+        (None, _) => report.skip_peer(hf, "no --python".into()),
+        (_, None) => report.skip_peer(hf, "no checkpoint: pass --peer-checkpoint".into()),
     }
     pb.finish_and_clear();
 }

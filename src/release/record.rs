@@ -246,7 +246,7 @@ pub(crate) mod tests {
         // OpenSSL made the key and the signature (docs/fuzzing.md): they verify in ours.
         let record = seeds.join("pass.json");
         let key = crate::release::sign::load_verifying_key(&seeds.join("key.pub.pem")).unwrap();
-        crate::release::sign::verify_file(&record, &key).unwrap();
+        crate::release::sign::tests::verify_file(&record, &key).unwrap();
     }
 
     /// Found by the release_record fuzz target (its input is the seed `long-float.json`): a

@@ -99,15 +99,10 @@ pub fn sign_file(record: &Path, key: &SigningKey) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// Checks `record`'s signature with `key`: an error naming the record or the signature file
-/// when it is missing, malformed, or not over these bytes by this key.
-pub fn verify_file(record: &Path, key: &VerifyingKey) -> Result<()> {
-    let bytes = std::fs::read(record).map_err(|e| Error::io(record, e))?;
-    verify_bytes(record, &bytes, key)
-}
-
 /// Checks that [`sig_path`]`(record)` holds `key`'s signature over `bytes` (the record's
-/// contents, read once by the caller so that the bytes checked are the bytes it parses).
+/// contents, read once by the caller so that the bytes checked are the bytes it parses): an
+/// error naming the record or the signature file when it is missing, malformed, or not over
+/// these bytes by this key.
 pub fn verify_bytes(record: &Path, bytes: &[u8], key: &VerifyingKey) -> Result<()> {
     let path = sig_path(record);
     let sig = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
@@ -139,8 +134,13 @@ pub fn check_signature(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// The record file's signature, checked over the file as it is now.
+    pub(crate) fn verify_file(record: &Path, key: &VerifyingKey) -> Result<()> {
+        verify_bytes(record, &std::fs::read(record).unwrap(), key)
+    }
 
     #[test]
     fn sign_verify_round_trip_and_tampering() {

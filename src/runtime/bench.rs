@@ -267,6 +267,11 @@ impl Report {
         self.stages.decode_ms / (self.tokens_mean - 1.0).max(1.0)
     }
 
+    /// Lists a peer that was not measured, with why.
+    pub fn skip_peer(&mut self, name: &str, why: String) {
+        self.add_peer(name, PeerRuns::default(), why);
+    }
+
     /// Adds a peer, with ours / peer by median, end to end and per stage.
     pub fn add_peer(&mut self, name: &str, runs: PeerRuns, note: String) {
         let med = (!runs.runs_ms.is_empty()).then(|| median(runs.runs_ms.clone()));
@@ -468,8 +473,9 @@ pub fn parse_mtmd_cli(log: &str) -> Option<MtmdCliRun> {
         } else if let Some((v, _)) = num_after(line, "prompt eval time") {
             prompt = Some(v);
         } else if let Some((v, per)) = num_after(line, " eval time") {
-            let n: f64 = per.split_whitespace().next()?.parse().ok()?;
-            eval = Some((v, n));
+            // "/ N runs": no count leaves decode per token unknown (0), not the whole run.
+            let n = per.split_whitespace().next().and_then(|w| w.parse().ok());
+            eval = Some((v, n.unwrap_or(0.0)));
         }
     }
     let prompt: f64 = prompt?;
