@@ -66,14 +66,8 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         String::from_utf8_lossy(&run.stderr)
     );
     let m = json(&out.join("demo.json"));
-    let stages: Vec<&str> = m["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["name"].as_str().unwrap())
-        .collect();
     assert_eq!(
-        stages,
+        stage_names(&m),
         [
             "scaffold",
             "synthesize",
@@ -377,6 +371,16 @@ fn record_output(out: &Path, name: &str, rel: &str) {
     std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
 }
 
+/// The names of a run manifest's stages, in order.
+fn stage_names(m: &serde_json::Value) -> Vec<&str> {
+    m["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect()
+}
+
 /// Stage `name`'s record in a run manifest.
 fn stage<'a>(m: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
     m["stages"]
@@ -485,13 +489,7 @@ fn a_changed_val_frame_reruns_its_consumers_only(out: &Path) {
 /// the timed reports) write the same bytes as the first run.
 fn force_reruns_every_stage_to_the_same_bytes(out: &Path, first: &serde_json::Value) {
     let (ran, m) = rerun(out, &["--force"]);
-    let all: Vec<&str> = first["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["name"].as_str().unwrap())
-        .collect();
-    assert_eq!(ran, all);
+    assert_eq!(ran, stage_names(first));
     for (a, b) in first["stages"]
         .as_array()
         .unwrap()
