@@ -10,8 +10,9 @@ rules (`pixel_stack`) and the prompt by its tile layout (`image_block`). Runs on
 versions. Greedy, exactly --max-new-tokens tokens (the codec's answer
 length). Prints one JSON line:
 {"runs_ms": [...], "vision_ms": [...], "prefill_ms": [...], "decode_ms_per_token": [...],
- "prompt_tokens": N, "new_tokens": N, "images": 2, "transformers": V, "torch": V}
-(per run: the vision tower's forward; generate's first forward pass less the vision; the mean
+ "prompt_tokens": N, "new_tokens": N, "images": 2, "transformers": V, "torch": V,
+ "cpu_capability": C}
+(per run: the vision tower's forward; generate's first forward pass less the part of it the vision took (4.x runs the vision inside it, 5.x before it); the mean
 of its later forward passes, one token each).
 """
 
@@ -113,27 +114,31 @@ def main():
     chat = processor.apply_chat_template(messages, add_generation_prompt=True)
     n = args.max_new_tokens
 
-    # Stage timers (milliseconds, this run): the vision tower's forward, and every forward
-    # pass of the whole model (generate's first is the prefill, vision included; each later
-    # one decodes one token).
-    vision_ms, forward_ms = [], []
+    # Stage timers (perf_counter intervals, this run): the vision tower's forward, and every
+    # forward pass of the whole model (generate's first is the prefill; each later one decodes
+    # one token). 4.x runs the vision inside the first pass, 5.x before it (generate prepares the
+    # image features first), so the prefill is the first pass less what of it the vision covers.
+    vision_iv, forward_iv = [], []
 
     def timer(into):
         start = [0.0]
         pre = lambda *_: start.__setitem__(0, time.perf_counter())
-        post = lambda *_: into.append((time.perf_counter() - start[0]) * 1e3)
+        post = lambda *_: into.append((start[0], time.perf_counter()))
         return pre, post
 
-    for module, into in [(model.model.vision_model, vision_ms), (model, forward_ms)]:
+    for module, into in [(model.model.vision_model, vision_iv), (model, forward_iv)]:
         pre, post = timer(into)
         module.register_forward_pre_hook(pre)
         module.register_forward_hook(post)
 
+    def ms(a, b):
+        return max(0.0, b - a) * 1e3
+
     runs, prompt_tokens, new_tokens = [], 0, 0
     stages = {"vision_ms": [], "prefill_ms": [], "decode_ms_per_token": []}
     for i in range(args.warmup + args.runs):
-        vision_ms.clear()
-        forward_ms.clear()
+        vision_iv.clear()
+        forward_iv.clear()
         t0 = time.perf_counter()
         image = Image.open(args.image).convert("RGB")
         pixels, rows, cols = pixel_stack(image, tile, ip.rescale_factor, ip.image_mean, ip.image_std)
@@ -148,11 +153,12 @@ def main():
         new_tokens = out.shape[1] - prompt_tokens
         if i >= args.warmup:
             runs.append(dt)
-            vision = sum(vision_ms)
-            stages["vision_ms"].append(vision)
-            stages["prefill_ms"].append(forward_ms[0] - vision)
-            later = forward_ms[1:]
-            stages["decode_ms_per_token"].append(statistics.mean(later) if later else 0.0)
+            (f0, f1), later = forward_iv[0], forward_iv[1:]
+            inside = sum(ms(max(a, f0), min(b, f1)) for a, b in vision_iv)
+            stages["vision_ms"].append(sum(ms(a, b) for a, b in vision_iv))
+            stages["prefill_ms"].append(ms(f0, f1) - inside)
+            steps = [ms(a, b) for a, b in later]
+            stages["decode_ms_per_token"].append(statistics.mean(steps) if steps else 0.0)
     images = pixels.shape[0]
     print(
         json.dumps(
@@ -164,6 +170,8 @@ def main():
                 "images": images,
                 "transformers": transformers.__version__,
                 "torch": torch.__version__,
+                # The ISA torch's kernels dispatch to here (AVX2, AVX512, ...).
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             }
         )
     )

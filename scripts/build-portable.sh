@@ -12,4 +12,5 @@ scripts/setup.sh
 export RUSTFLAGS="${PORTABLE_RUSTFLAGS:-}"   # set (even empty) wins over .cargo/config.toml
 target="${CARGO_TARGET_DIR:-target}/portable"
 cargo build --release --target-dir "$target" "$@"
+"$target/release/litevla" --version >/dev/null   # it runs on this CPU too
 echo "portable binary: $target/release/litevla"

@@ -38,3 +38,15 @@ pub(crate) fn with_llama_log_errors_only<T>(f: impl FnOnce() -> T) -> T {
     llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());
     r
 }
+
+/// ggml's own list of the CPU features it was compiled with ("CPU : SSE3 = 1 | AVX2 = 1 | ..."),
+/// the line stock llama.cpp tools log as `system_info`.
+pub(crate) fn system_info() -> String {
+    init_backend();
+    // SAFETY: returns a NUL-terminated static buffer that lives for the process.
+    let p = unsafe { sys::llama_print_system_info() };
+    unsafe { CStr::from_ptr(p) }
+        .to_string_lossy()
+        .trim()
+        .to_string()
+}

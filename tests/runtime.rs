@@ -441,9 +441,18 @@ fn bench_peers_measure_stock_llama_mtmd_cli_and_transformers() {
         );
         assert!(stdout.contains("  its stages (ms): encode"), "{stdout}");
     };
+    // What each side was built for: ours from rustc's target features and ggml's own feature
+    // line; stock's from its --version and build tree, which the replay stand-in lacks.
+    let build = r["build"].as_str().unwrap();
+    assert!(
+        build.contains("rustc target features:") && build.contains("ggml: CPU :"),
+        "{build}"
+    );
+    assert!(stdout.contains("build: CPU "), "{stdout}");
     let mtmd = check(&peers[0], "llama-mtmd-cli");
     stages(&peers[0]);
     if real.is_none() {
+        assert!(peers[0]["build"].is_null(), "{}", peers[0]);
         assert_eq!(mtmd, LOGGED_PROMPT_EVAL_MS + LOGGED_EVAL_MS);
         assert_eq!(peers[0]["stages"]["encode_ms"].as_f64(), Some(36.0));
     }
@@ -452,5 +461,10 @@ fn bench_peers_measure_stock_llama_mtmd_cli_and_transformers() {
         stages(&peers[1]);
         let note = peers[1]["note"].as_str().unwrap();
         assert!(note.contains(f.checkpoint.to_str().unwrap()), "{note}");
+        let build = peers[1]["build"].as_str().unwrap();
+        assert!(
+            build.starts_with("transformers ") && build.contains("torch CPU capability "),
+            "{build}"
+        );
     }
 }

@@ -131,6 +131,7 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
         instruction: a.instruction.clone(),
         frames: frames.iter().map(|p| p.display().to_string()).collect(),
         omp_wait_policy: std::env::var("OMP_WAIT_POLICY").ok(),
+        build: build_description(gguf),
     };
     let mut report = Report::new(info, &samples)?;
     if a.peers {
@@ -153,6 +154,40 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
         crate::fsutil::write_atomic(p, histogram_svg(&report.runs_ms, &title).as_bytes())?;
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The CPU, the x86 ISA extensions rustc compiled our code for (`-C target-cpu`), and for
+/// llama.cpp ggml's own feature line: what a ratio against a peer's build depends on.
+fn build_description(llama: bool) -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|c| {
+            c.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let mut isa = Vec::new();
+    macro_rules! features {
+        ($($f:tt),*) => { $( if cfg!(target_feature = $f) { isa.push($f); } )* };
+    }
+    features!(
+        "avx2",
+        "fma",
+        "f16c",
+        "avx512f",
+        "avx512bw",
+        "avx512vnni",
+        "avx512bf16",
+        "amx-tile",
+        "neon"
+    );
+    let mut s = format!("CPU {cpu}; rustc target features: {}", isa.join(" "));
+    if llama {
+        s += &format!("; ggml: {}", crate::llama_backend::system_info());
+    }
+    s
 }
 
 fn add_peers(a: &BenchArgs, spec: &PolicySpec, work: &PeerWork<'_>, report: &mut Report) {

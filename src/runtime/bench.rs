@@ -160,6 +160,7 @@ pub struct PeerResult {
     pub stages: Option<PeerStages>,
     /// ours / peer per stage: encode (whole frame), prefill, decode per token.
     pub stage_ratios: Option<StageRatios>,
+    pub build: Option<String>,
     pub note: String,
 }
 
@@ -177,6 +178,9 @@ pub struct StageRatios {
 pub struct PeerRuns {
     pub runs_ms: Vec<f64>,
     pub stages: Vec<PeerStages>,
+    /// How the peer was built, in its own words (stock: `--version` and its CMake cache; the torch and
+    /// transformers versions and torch's CPU capability).
+    pub build: Option<String>,
 }
 
 /// What was measured, and how.
@@ -192,6 +196,8 @@ pub struct RunInfo {
     /// libgomp's wait policy (read at process start): spinning OpenMP threads collapse on an
     /// oversubscribed CPU, so the figure depends on it (docs/runtime.md).
     pub omp_wait_policy: Option<String>,
+    /// The CPU, and the ISA this binary was built for (ours vs a peer's flags decide a ratio).
+    pub build: String,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -289,6 +295,7 @@ impl Report {
             runs_ms: runs.runs_ms,
             stages,
             stage_ratios,
+            build: runs.build,
             note,
         });
     }
@@ -306,6 +313,7 @@ impl Report {
             self.info.threads,
             self.info.omp_wait_policy.as_deref().unwrap_or("unset")
         );
+        let _ = writeln!(s, "build: {}", self.info.build);
         let _ = writeln!(
             s,
             "| runs | mean ms | std ms | min ms | max ms | Hz | p50 ms | p95 ms | p99 ms |"
@@ -347,6 +355,9 @@ impl Report {
                             sr.prefill,
                             sr.decode_per_token
                         );
+                    }
+                    if let Some(b) = &p.build {
+                        let _ = writeln!(s, "  its build: {b}");
                     }
                 }
                 _ => {
@@ -419,6 +430,7 @@ impl MtmdCliPeer<'_> {
             runs.runs_ms.push(r.total_ms);
             runs.stages.push(r.stages);
         }
+        runs.build = stock_build(self.binary);
         Ok(runs)
     }
 
@@ -447,7 +459,7 @@ impl MtmdCliPeer<'_> {
 }
 
 /// One stock-CLI run, from its log.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct MtmdCliRun {
     /// `prompt eval time` + `eval time` (model load and process start excluded).
     pub total_ms: f64,
@@ -495,6 +507,47 @@ pub fn parse_mtmd_cli(log: &str) -> Option<MtmdCliRun> {
     })
 }
 
+/// How a stock CLI was built: its `--version` lines, and the CPU settings of the CMake cache of
+/// the build tree it sits in (`build/bin/X` -> `build/CMakeCache.txt`), since the CLI itself
+/// never logs its ggml features. `None` when neither says anything.
+pub fn stock_build(binary: &Path) -> Option<String> {
+    let mut parts = Vec::new();
+    if let Ok(out) = Command::new(binary).arg("--version").output() {
+        let text = String::from_utf8_lossy(&out.stderr) + String::from_utf8_lossy(&out.stdout);
+        parts.extend(
+            text.lines()
+                .filter(|l| l.starts_with("version:") || l.starts_with("built with"))
+                .map(|l| l.trim().to_string()),
+        );
+    }
+    let cache = binary.parent()?.parent()?.join("CMakeCache.txt");
+    if let Ok(text) = std::fs::read_to_string(&cache) {
+        let flags: Vec<String> = text
+            .lines()
+            .filter_map(|l| {
+                let (key, value) = l.split_once(':')?;
+                let value = value.split_once('=')?.1;
+                // Always the switches that pick the CPU code; the ISA flags when set (with
+                // GGML_NATIVE=ON they stay OFF and -march=native decides).
+                const ALWAYS: [&str; 5] = [
+                    "CMAKE_BUILD_TYPE",
+                    "GGML_NATIVE",
+                    "GGML_CPU_ALL_VARIANTS",
+                    "GGML_CPU_REPACK",
+                    "GGML_OPENMP",
+                ];
+                let isa = ["GGML_AVX", "GGML_FMA", "GGML_F16C", "GGML_AMX", "GGML_BMI2"]
+                    .iter()
+                    .any(|p| key.starts_with(p))
+                    && value == "ON";
+                (ALWAYS.contains(&key) || isa).then(|| format!("{key}={value}"))
+            })
+            .collect();
+        parts.push(format!("{}: {}", cache.display(), flags.join(" ")));
+    }
+    (!parts.is_empty()).then(|| parts.join("; "))
+}
+
 /// HF transformers FP32 on a candle checkpoint via scripts/bench_transformers.py.
 pub fn transformers_peer(
     python: &Path,
@@ -540,7 +593,17 @@ pub fn transformers_peer(
         })
         .collect::<Option<Vec<_>>>()
         .ok_or_else(|| bad("stage figures for every run"))?;
-    Ok(PeerRuns { runs_ms, stages })
+    let build = format!(
+        "transformers {}, torch {}, torch CPU capability {}",
+        v["transformers"].as_str().unwrap_or("?"),
+        v["torch"].as_str().unwrap_or("?"),
+        v["cpu_capability"].as_str().unwrap_or("?")
+    );
+    Ok(PeerRuns {
+        runs_ms,
+        stages,
+        build: Some(build),
+    })
 }
 
 #[cfg(test)]
@@ -583,5 +646,36 @@ mod tests {
             }
         );
         assert_eq!(parse_mtmd_cli("nothing"), None);
+    }
+
+    #[test]
+    fn stock_build_reads_version_and_the_cmake_cache_beside_the_binary() {
+        use std::os::unix::fs::PermissionsExt;
+        let tmp = tempfile::tempdir().unwrap();
+        let bin = tmp.path().join("build/bin");
+        std::fs::create_dir_all(&bin).unwrap();
+        let cli = bin.join("llama-mtmd-cli");
+        std::fs::write(
+            &cli,
+            "#!/bin/sh\necho 'version: 1 (abc)' >&2\necho 'built with GNU 12 for Linux x86_64' >&2\n",
+        )
+        .unwrap();
+        std::fs::set_permissions(&cli, std::fs::Permissions::from_mode(0o755)).unwrap();
+        assert_eq!(
+            stock_build(&cli).unwrap(),
+            "version: 1 (abc); built with GNU 12 for Linux x86_64"
+        );
+        std::fs::write(
+            tmp.path().join("build/CMakeCache.txt"),
+            "// comment\nCMAKE_BUILD_TYPE:STRING=Release\nGGML_NATIVE:BOOL=OFF\n\
+             GGML_AVX2:BOOL=ON\nGGML_AVX512:BOOL=OFF\nGGML_CUDA_FA:BOOL=ON\n",
+        )
+        .unwrap();
+        let b = stock_build(&cli).unwrap();
+        assert!(
+            b.ends_with("CMakeCache.txt: CMAKE_BUILD_TYPE=Release GGML_NATIVE=OFF GGML_AVX2=ON"),
+            "{b}"
+        );
+        assert_eq!(stock_build(Path::new("/nonexistent/x")), None);
     }
 }

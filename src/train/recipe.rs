@@ -229,13 +229,19 @@ mod tests {
     fn shipped_recipes_parse() {
         let demo = Recipe::parse(DEMO, "demo.toml", &[]).unwrap();
         assert_eq!(demo.lora.r, 8);
-        let paper = std::fs::read_to_string(
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("recipes/smolvlm-256m-lora.toml"),
-        )
-        .unwrap();
-        let paper = Recipe::parse(&paper, "smolvlm-256m-lora.toml", &[]).unwrap();
+        let shipped = |name: &str| {
+            let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("recipes")
+                .join(name);
+            Recipe::parse(&std::fs::read_to_string(p).unwrap(), name, &[]).unwrap()
+        };
+        let paper = shipped("smolvlm-256m-lora.toml");
         assert_eq!(paper.base_model, "HuggingFaceTB/SmolVLM-256M-Instruct");
         assert_eq!((paper.lora.r, paper.lora.alpha), (8, 8.0));
+        // The real-text run keeps the paper's adapter on the text projections.
+        let real = shipped("smolvlm-256m-real-text.toml");
+        assert_eq!((real.lora.r, real.lora.alpha), (8, 8.0));
+        assert!(!real.lora.adapts_vision() && !real.lora.adapts_connector());
     }
 
     #[test]
