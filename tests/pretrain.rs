@@ -191,3 +191,36 @@ fn bad_inputs_fail_with_a_clear_error_before_training() {
         &["[world]", "too small for the object count"],
     );
 }
+
+#[test]
+fn a_frozen_tower_trains_the_connector_and_text_model_only() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = scaffold(tmp.path());
+    let out = tmp.path().join("run");
+    let r = recipe(
+        &base,
+        &out,
+        &["train.max_steps=2", "train.frozen_tower_steps=2"],
+    );
+    pretrain(&r, false, false).unwrap();
+    let read = |dir: &Path| std::fs::read(dir.join("model.safetensors")).unwrap();
+    let (before, after) = (read(&base), read(&out.join("model")));
+    let (before, after) = (
+        safetensors::SafeTensors::deserialize(&before).unwrap(),
+        safetensors::SafeTensors::deserialize(&after).unwrap(),
+    );
+    let (mut tower, mut moved) = (0, std::collections::BTreeSet::new());
+    for (name, t) in before.tensors() {
+        let same = after.tensor(&name).unwrap().data() == t.data();
+        if name.starts_with("model.vision_model.") {
+            assert!(same, "{name} moved while the tower was frozen");
+            tower += 1;
+        } else if !same {
+            moved.insert(name.split('.').take(2).collect::<Vec<_>>().join("."));
+        }
+    }
+    assert!(tower > 0, "no vision tower tensors in the checkpoint");
+    for part in ["model.connector", "model.text_model"] {
+        assert!(moved.contains(part), "{part} did not train: {moved:?}");
+    }
+}

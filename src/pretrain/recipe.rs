@@ -56,6 +56,11 @@ pub struct PretrainTrain {
     pub checkpoint_every: u64,
     /// Log a metrics row every N steps.
     pub log_every: u64,
+    /// The first N steps train the connector and text model only, the vision tower frozen
+    /// (its forward pass without a backward: a fraction of a full step), so the text model
+    /// first learns to read the image; then every weight trains. Default 0.
+    #[serde(default)]
+    pub frozen_tower_steps: u64,
 }
 
 impl PretrainRecipe {

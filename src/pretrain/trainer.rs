@@ -145,7 +145,8 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
         for k in first..first + t.batch_size as u64 {
             let scene = &train_scenes[k as usize];
             let frame = prepare(&lm, scene, cfg, questions(scene, k))?;
-            let (nll, n) = frame_nll(&lm, &frame, Mode::Train)?;
+            let frozen_tower = step < t.frozen_tower_steps;
+            let (nll, n) = frame_nll(&lm, &frame, Mode::Train, frozen_tower)?;
             count += n;
             sum = Some(match sum {
                 Some(s) => (s + nll)?,
@@ -286,8 +287,19 @@ fn prepare(lm: &LoadedModel, scene: &Scene, cfg: &SimConfig, qas: Vec<Qa>) -> Re
 }
 
 /// Summed answer-token NLL over the frame's questions, and how many tokens it sums.
-fn frame_nll(lm: &LoadedModel, f: &Frame, mode: Mode) -> Result<(Tensor, usize)> {
-    let features = fill_slots(lm.model.image_features(&f.tiles, mode)?, f.slots)?;
+fn frame_nll(
+    lm: &LoadedModel,
+    f: &Frame,
+    mode: Mode,
+    frozen_tower: bool,
+) -> Result<(Tensor, usize)> {
+    let per_tile = if frozen_tower {
+        let tower = lm.model.vision.forward(&f.tiles, Mode::Infer)?.detach();
+        lm.model.connector.forward(&tower)?
+    } else {
+        lm.model.image_features(&f.tiles, mode)?
+    };
+    let features = fill_slots(per_tile, f.slots)?;
     let mut sum: Option<Tensor> = None;
     let mut count = 0;
     for it in &f.items {

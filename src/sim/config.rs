@@ -116,6 +116,15 @@ pub struct ExpertConfig {
     pub avoid_m: f32,
     /// Strength of that push. Default 0.15.
     pub avoid_gain: f32,
+    /// Demonstrations only (`data synth`): while the expert drives, the robot executes its
+    /// turn rate plus a perturbation drawn uniformly from [-this, this] rad/s and held for
+    /// `perturb_hold_s`, and the frame's label stays the expert's command at the state it
+    /// reached (noise injection, as in DART). Without it the expert keeps the target dead
+    /// ahead, about 90 % of the turn-rate labels are zero, and a policy that never steers
+    /// fits them. Default 0 (off).
+    pub perturb_angular: f32,
+    /// How long one perturbation is held. Default 0.5 s.
+    pub perturb_hold_s: f32,
 }
 
 impl Default for SimConfig {
@@ -192,6 +201,8 @@ impl Default for ExpertConfig {
             turn_in_place_deg: 45.0,
             avoid_m: 0.35,
             avoid_gain: 0.15,
+            perturb_angular: 0.0,
+            perturb_hold_s: 0.5,
         }
     }
 }
@@ -252,6 +263,7 @@ impl SimConfig {
             ("expert.slow_down_m", self.expert.slow_down_m),
             ("expert.min_speed", self.expert.min_speed),
             ("expert.avoid_m", self.expert.avoid_m),
+            ("expert.perturb_hold_s", self.expert.perturb_hold_s),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -290,6 +302,12 @@ impl SimConfig {
             return Err(invalid(
                 "expert.stop_gap_m must be in [0, task.goal_radius_m)".into(),
             ));
+        }
+        let p = self.expert.perturb_angular;
+        if !(p.is_finite() && (0.0..=self.robot.max_angular).contains(&p)) {
+            return Err(invalid(format!(
+                "expert.perturb_angular must be in [0, robot.max_angular], got {p}"
+            )));
         }
         if self.expert.min_speed > self.robot.max_linear {
             return Err(invalid(

@@ -3,13 +3,16 @@
 
 use super::config::SimConfig;
 use super::episode::EpisodeSpec;
-use super::expert::ExpertPolicy;
+use super::expert::{expert_command, ExpertPolicy};
 use super::render::Renderer;
 use super::robot::RobotState;
-use super::runner::{run_episode, Latency, RunResult};
+use super::runner::{run_episode, Latency, Observation, RunResult, SimPolicy};
 use crate::action::Action;
+use crate::policy::Decision;
 use crate::Result;
 use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use std::time::Duration;
 
 /// One demonstration step: what the camera saw and what the expert commanded.
@@ -37,14 +40,14 @@ pub struct ExpertDemo {
 }
 
 impl ExpertDemo {
-    /// Runs the expert (cheap: no rendering).
+    /// Runs the expert (cheap: no rendering), perturbed when `expert.perturb_angular` is set.
     pub fn new(spec: EpisodeSpec, cfg: &SimConfig) -> Result<Self> {
-        let result = run_episode(
-            &spec,
-            cfg,
-            &mut ExpertPolicy::new(cfg),
-            Latency::Fixed(Duration::ZERO),
-        )?;
+        let latency = Latency::Fixed(Duration::ZERO);
+        let result = if cfg.expert.perturb_angular > 0.0 {
+            run_episode(&spec, cfg, &mut PerturbedExpert::new(&spec, cfg), latency)?
+        } else {
+            run_episode(&spec, cfg, &mut ExpertPolicy::new(cfg), latency)?
+        };
         Ok(ExpertDemo { spec, result })
     }
 
@@ -63,7 +66,7 @@ impl ExpertDemo {
 
     /// The steps with frames rendered at `cfg.image_size` through `cfg.camera`: the same
     /// frames a camera policy would get at these states in [`run_episode`].
-    pub fn steps(&self, cfg: &SimConfig) -> impl ExactSizeIterator<Item = Step> + '_ {
+    pub fn steps<'a>(&'a self, cfg: &'a SimConfig) -> impl ExactSizeIterator<Item = Step> + 'a {
         let renderer = Renderer::new(&self.spec.world, cfg.image_size, &cfg.camera);
         let last = self.len().saturating_sub(1);
         self.result
@@ -76,9 +79,65 @@ impl ExpertDemo {
                 frame: renderer.render(d.state.pose, index as u64),
                 state: d.state,
                 instruction: self.spec.instruction.clone(),
-                action: d.action,
+                // The expert's command at the state, not the perturbed one that was executed.
+                action: expert_command(&self.spec, d.state.pose, cfg),
                 done: index == last,
             })
+    }
+}
+
+/// The expert driving with a held random turn-rate perturbation added to what it executes
+/// (see `ExpertConfig::perturb_angular`). Once the expert stops, so does the perturbation, so
+/// a demonstration still ends at rest on the goal.
+struct PerturbedExpert {
+    cfg: SimConfig,
+    rng: ChaCha8Rng,
+    offset: f32,
+    /// Decisions left before a new offset is drawn.
+    left: u64,
+    hold: u64,
+}
+
+impl PerturbedExpert {
+    fn new(spec: &EpisodeSpec, cfg: &SimConfig) -> Self {
+        // Decisions per perturbation (the slack keeps 0.5 / 0.1 at 5 in f32).
+        let hold = (cfg.expert.perturb_hold_s / cfg.control_period_s - 1e-4)
+            .ceil()
+            .max(1.0) as u64;
+        PerturbedExpert {
+            cfg: cfg.clone(),
+            // Its own stream: the episode's layout draws stay as they were.
+            rng: ChaCha8Rng::seed_from_u64(spec.seed ^ 0xD1A7_5EED),
+            offset: 0.0,
+            left: 0,
+            hold,
+        }
+    }
+}
+
+impl SimPolicy for PerturbedExpert {
+    fn needs_frame(&self) -> bool {
+        false
+    }
+
+    fn decide(&mut self, obs: &Observation<'_>) -> Result<Decision> {
+        let mut action = expert_command(obs.spec, obs.state.pose, &self.cfg);
+        if self.left == 0 {
+            let p = self.cfg.expert.perturb_angular;
+            self.offset = self.rng.random_range(-p..=p);
+            self.left = self.hold;
+        }
+        self.left -= 1;
+        if action != Action::ZERO {
+            let max = self.cfg.robot.max_angular;
+            action.angular_z = (action.angular_z + self.offset).clamp(-max, max);
+        }
+        Ok(Decision {
+            action,
+            tokens: Vec::new(),
+            refused: None,
+            timings: Default::default(),
+        })
     }
 }
 
@@ -144,5 +203,46 @@ mod tests {
                 assert!(steps.iter().any(|s| s.action.linear_x > 0.1));
             }
         }
+    }
+
+    #[test]
+    fn perturbed_demonstrations_label_the_experts_command_and_still_succeed() {
+        let clean = cfg();
+        let mut noisy = cfg();
+        noisy.expert.perturb_angular = 1.0;
+        let (mut turning_clean, mut turning_noisy, mut frames_clean, mut frames_noisy) =
+            (0, 0, 0, 0);
+        let mut executed_differs = false;
+        for i in 0..8 {
+            let seed = episode_seed(5, i);
+            for (c, turning, frames) in [
+                (&clean, &mut turning_clean, &mut frames_clean),
+                (&noisy, &mut turning_noisy, &mut frames_noisy),
+            ] {
+                let spec = sample_episode(seed, c).unwrap();
+                let demo = ExpertDemo::new(spec, c).unwrap();
+                assert!(demo.success(), "episode {i}");
+                let steps: Vec<Step> = demo.steps(c).collect();
+                assert_eq!(steps.last().unwrap().action, Action::ZERO);
+                for (s, d) in steps.iter().zip(&demo.result.decisions) {
+                    assert_eq!(s.action, expert_command(&demo.spec, d.state.pose, c));
+                    executed_differs |= s.action != d.action;
+                }
+                *turning += steps
+                    .iter()
+                    .filter(|s| s.action.angular_z.abs() > 0.1)
+                    .count();
+                *frames += steps.len();
+            }
+        }
+        assert!(executed_differs, "the perturbation never changed a command");
+        // Clean demonstrations face the target most of the time; perturbed ones keep turning.
+        let share = |t: usize, n: usize| t as f32 / n as f32;
+        assert!(share(turning_clean, frames_clean) < 0.2);
+        assert!(share(turning_noisy, frames_noisy) > 0.4);
+        let mut bad = cfg();
+        bad.expert.perturb_angular = 2.0;
+        let msg = bad.validate().unwrap_err().to_string();
+        assert!(msg.contains("expert.perturb_angular"), "{msg}");
     }
 }
