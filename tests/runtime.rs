@@ -373,7 +373,12 @@ fn the_stock_cli_log_parses_to_its_prompt_eval_plus_eval() {
         (s.prefill_ms - (LOGGED_PROMPT_EVAL_MS - 36.0)).abs() < 1e-9,
         "{s:?}"
     );
-    assert_eq!(s.decode_ms_per_token, LOGGED_EVAL_MS / 2.0);
+    assert_eq!(s.decode_ms_per_token, Some(LOGGED_EVAL_MS / 2.0));
+    // A run that generated one token has no decode per token to compare, not a zero.
+    let one = log.replace(" /     2 runs", " /     0 runs");
+    assert_ne!(one, log, "the fixture's eval line changed");
+    let r = litevla::runtime::bench::parse_mtmd_cli(&one).unwrap();
+    assert_eq!(r.stages.decode_ms_per_token, None);
 }
 
 /// `bench --peers` with both peers there: stock llama-mtmd-cli on the same pair (the real binary

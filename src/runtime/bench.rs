@@ -130,8 +130,9 @@ pub struct PeerStages {
     pub encode_chunks: usize,
     /// The prompt's pass through the language model, without the encodes.
     pub prefill_ms: f64,
-    /// One generated token's forward pass, after the first.
-    pub decode_ms_per_token: f64,
+    /// One generated token's forward pass, after the first; None when the peer generated at
+    /// most one token (nothing to time), so no ratio is made of it.
+    pub decode_ms_per_token: Option<f64>,
 }
 
 impl PeerStages {
@@ -142,7 +143,10 @@ impl PeerStages {
             encode_ms: m(|r| r.encode_ms),
             encode_chunks: runs[0].encode_chunks,
             prefill_ms: m(|r| r.prefill_ms),
-            decode_ms_per_token: m(|r| r.decode_ms_per_token),
+            decode_ms_per_token: {
+                let known: Vec<f64> = runs.iter().filter_map(|r| r.decode_ms_per_token).collect();
+                (!known.is_empty()).then(|| median(known))
+            },
         })
     }
 }
@@ -169,7 +173,8 @@ pub struct PeerResult {
 pub struct StageRatios {
     pub encode: f64,
     pub prefill: f64,
-    pub decode_per_token: f64,
+    /// None when the peer's decode per token is unknown.
+    pub decode_per_token: Option<f64>,
 }
 
 /// One peer's measurement: end-to-end milliseconds per run and, when it reports them, its
@@ -286,7 +291,9 @@ impl Report {
         let stage_ratios = stages.map(|p| StageRatios {
             encode: self.stages.encode_ms / p.encode_ms,
             prefill: self.stages.prefill_ms / p.prefill_ms,
-            decode_per_token: self.decode_ms_per_token() / p.decode_ms_per_token,
+            decode_per_token: p
+                .decode_ms_per_token
+                .map(|d| self.decode_ms_per_token() / d),
         });
         self.peers.push(PeerResult {
             name: name.to_string(),
@@ -345,15 +352,17 @@ impl Report {
                     if let (Some(ps), Some(sr)) = (p.stages, p.stage_ratios) {
                         let _ = writeln!(
                             s,
-                            "  its stages (ms): encode {:.1} ({} chunks, {:.1} per chunk), prefill {:.1}, decode {:.2} per token; ours / peer: encode {:.2}x, prefill {:.2}x, decode {:.2}x",
+                            "  its stages (ms): encode {:.1} ({} chunks, {:.1} per chunk), prefill {:.1}, decode {} per token; ours / peer: encode {:.2}x, prefill {:.2}x, decode {}",
                             ps.encode_ms,
                             ps.encode_chunks,
                             ps.encode_ms / ps.encode_chunks.max(1) as f64,
                             ps.prefill_ms,
-                            ps.decode_ms_per_token,
+                            ps.decode_ms_per_token
+                                .map_or("n/a (one token)".into(), |d| format!("{d:.2}")),
                             sr.encode,
                             sr.prefill,
                             sr.decode_per_token
+                                .map_or("n/a".into(), |r| format!("{r:.2}x")),
                         );
                     }
                     if let Some(b) = &p.build {
@@ -502,7 +511,7 @@ pub fn parse_mtmd_cli(log: &str) -> Option<MtmdCliRun> {
             encode_ms: encode,
             encode_chunks: chunks,
             prefill_ms: prompt - encode,
-            decode_ms_per_token: if eval_n > 0.0 { eval_ms / eval_n } else { 0.0 },
+            decode_ms_per_token: (eval_n > 0.0).then(|| eval_ms / eval_n),
         },
     })
 }
@@ -588,7 +597,8 @@ pub fn transformers_peer(
                 encode_ms: *encode.get(i)?,
                 encode_chunks: chunks,
                 prefill_ms: *prefill.get(i)?,
-                decode_ms_per_token: *decode.get(i)?,
+                // The script writes 0 when a run generated one token.
+                decode_ms_per_token: decode.get(i).map(|&d| (d > 0.0).then_some(d))?,
             })
         })
         .collect::<Option<Vec<_>>>()
@@ -642,10 +652,28 @@ mod tests {
                 encode_ms: 3305.0,
                 encode_chunks: 2,
                 prefill_ms: 3651.0 - 3305.0,
-                decode_ms_per_token: 13.0,
+                decode_ms_per_token: Some(13.0),
             }
         );
         assert_eq!(parse_mtmd_cli("nothing"), None);
+    }
+
+    #[test]
+    fn an_unknown_decode_per_token_stays_out_of_the_median_and_the_ratio() {
+        let run = |d| PeerStages {
+            encode_ms: 10.0,
+            encode_chunks: 2,
+            prefill_ms: 5.0,
+            decode_ms_per_token: d,
+        };
+        let m = PeerStages::median_of(&[run(None), run(Some(4.0)), run(Some(6.0))]).unwrap();
+        assert_eq!(m.decode_ms_per_token, Some(5.0));
+        assert_eq!(
+            PeerStages::median_of(&[run(None)])
+                .unwrap()
+                .decode_ms_per_token,
+            None
+        );
     }
 
     #[test]
