@@ -39,10 +39,14 @@ impl TrainState {
     ) -> serde_json::Value {
         self.step += 1;
         self.losses.push((self.step, loss));
-        let frames = (self.step - start_step) as usize * per_step;
-        let fps = frames as f64 / since.elapsed().as_secs_f64().max(1e-9);
+        let steps = self.step - start_step;
+        let seconds = since.elapsed().as_secs_f64().max(1e-9);
+        let fps = (steps as usize * per_step) as f64 / seconds;
         bar.set_position(self.step);
-        bar.set_message(format!("loss {loss:.4} lr {lr:.2e} {fps:.1} frames/s"));
+        bar.set_message(format!(
+            "loss {loss:.4} lr {lr:.2e} {:.2} steps/s {fps:.1} frames/s",
+            steps as f64 / seconds
+        ));
         serde_json::json!({ "step": self.step, "loss": loss, "lr": lr, "frames_per_s": fps })
     }
 }
