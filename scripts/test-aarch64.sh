@@ -28,8 +28,11 @@ mkdir -p "$work"
 target="${CARGO_TARGET_DIR:-target}"
 a64="$target/$triple/release/litevla"
 x86="${LITEVLA_X86_BIN:-$target/release/litevla}"
-[ -x "$a64" ] || scripts/build-aarch64.sh
-[ -x "$x86" ] || cargo build --release --target-dir "$target"
+# Both builds are brought up to date (a no-op when nothing changed), so a cached binary from
+# older sources is never the one tested; LITEVLA_X86_BIN names an x86 build the caller keeps.
+scripts/build-aarch64.sh
+[ -n "${LITEVLA_X86_BIN:-}" ] || cargo build --release --target-dir "$target"
+[ -x "$x86" ] || { echo "test-aarch64.sh: no x86 binary at $x86" >&2; exit 1; }
 t0=$(date +%s)
 
 if [ "$skip_unit" = 0 ]; then
