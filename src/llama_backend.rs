@@ -2,7 +2,7 @@
 //! need: below both, so neither imports the other.
 
 use llama_cpp_sys_2 as sys;
-use std::ffi::{c_char, CStr};
+use std::ffi::{c_char, c_void, CStr, CString};
 use std::sync::Once;
 
 /// `llama_backend_init` once per process (it only sets up ggml's tables; never freed), with
@@ -16,13 +16,72 @@ pub(crate) fn init_backend() {
     });
 }
 
-/// Runs `f` with llama.cpp's (and ggml's) log cut to errors, then routes it to `tracing`
-/// again. Swaps a process-wide callback: only while no other thread uses llama.cpp.
+/// llama.cpp's and ggml's log callbacks as they are now, to put back after a swap.
+#[derive(Clone, Copy)]
+struct Callbacks {
+    llama: (sys::ggml_log_callback, *mut c_void),
+    ggml: (sys::ggml_log_callback, *mut c_void),
+}
+
+impl Callbacks {
+    fn current() -> Self {
+        let mut c = Callbacks {
+            llama: (None, std::ptr::null_mut()),
+            ggml: (None, std::ptr::null_mut()),
+        };
+        // SAFETY: both getters only write the two out-pointers.
+        unsafe {
+            sys::llama_log_get(&mut c.llama.0, &mut c.llama.1);
+            sys::ggml_log_get(&mut c.ggml.0, &mut c.ggml.1);
+        }
+        c
+    }
+}
+
+/// Puts the saved callbacks back when dropped, also when `f` panics (a callback left pointing
+/// at a dead stack frame would be called by the next log line).
+struct Restore(Callbacks);
+
+impl Drop for Restore {
+    fn drop(&mut self) {
+        // SAFETY: callbacks and data pointers llama.cpp itself returned; llama_log_set also
+        // sets ggml's, so ggml's own comes back after it.
+        unsafe {
+            sys::llama_log_set(self.0.llama.0, self.0.llama.1);
+            sys::ggml_log_set(self.0.ggml.0, self.0.ggml.1);
+        }
+    }
+}
+
+/// Runs `f` with `cb` (given `data`) as llama.cpp's and ggml's log callback, then puts back the
+/// callbacks from before, so these swaps nest. Process-wide: only while no other thread uses
+/// llama.cpp.
+fn with_log_callback<T>(
+    cb: unsafe extern "C" fn(sys::ggml_log_level, *const c_char, *mut c_void),
+    data: *mut c_void,
+    f: impl FnOnce() -> T,
+) -> T {
+    init_backend();
+    let _restore = Restore(Callbacks::current());
+    // SAFETY: `data` outlives `f` (the caller's contract); the guard swaps the callback back.
+    unsafe { sys::llama_log_set(Some(cb), data) };
+    f()
+}
+
+/// Hands `text` at `level` to a saved callback (none: dropped).
+fn forward(to: (sys::ggml_log_callback, *mut c_void), level: sys::ggml_log_level, text: &str) {
+    if let (Some(cb), Ok(c)) = (to.0, CString::new(text)) {
+        // SAFETY: a callback llama.cpp returned, with its own data pointer.
+        unsafe { cb(level, c.as_ptr(), to.1) };
+    }
+}
+
+/// Runs `f` with llama.cpp's (and ggml's) log cut to errors, sent to `tracing`.
 pub(crate) fn with_llama_log_errors_only<T>(f: impl FnOnce() -> T) -> T {
     unsafe extern "C" fn errors_only(
         level: sys::ggml_log_level,
         text: *const c_char,
-        _: *mut std::ffi::c_void,
+        _: *mut c_void,
     ) {
         if level == sys::GGML_LOG_LEVEL_ERROR && !text.is_null() {
             // SAFETY: llama.cpp passes a NUL-terminated message.
@@ -30,37 +89,31 @@ pub(crate) fn with_llama_log_errors_only<T>(f: impl FnOnce() -> T) -> T {
             tracing::error!(target: "llama-cpp-2", "{}", msg.trim_end());
         }
     }
-    init_backend();
-    // SAFETY: a plain function pointer with no user data, valid for the whole process.
-    unsafe { sys::llama_log_set(Some(errors_only), std::ptr::null_mut()) };
-    let r = f();
-    // The same states as at init (they are created once), so the log continues as before.
-    llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());
-    r
+    with_log_callback(errors_only, std::ptr::null_mut(), f)
 }
 
-/// Runs `f` with llama.cpp's warnings held back and returned as whole lines, instead of logged
-/// as they come: llama.cpp writes one warning in several calls without a newline, which the
-/// tracing bridge logs as fragments, each flagged "buffered spuriously". Errors still go to
-/// tracing at once, everything else at debug level. Swaps a process-wide callback: only while
-/// no other thread uses llama.cpp.
-pub(crate) fn with_llama_warnings_collected<T>(f: impl FnOnce() -> T) -> (T, Vec<String>) {
-    #[derive(Default)]
+/// Runs `f` with llama.cpp's warnings joined into whole lines before they go on to the callback
+/// in place (llama.cpp writes one warning in several calls without a newline, which the tracing
+/// bridge logs as fragments flagged "buffered spuriously"), and the lines `demote` picks sent at
+/// debug level instead (per-tensor noise). Everything else passes through as it comes. Nests
+/// inside [`with_llama_log_errors_only`], whose filter then still applies.
+pub(crate) fn with_llama_warnings_joined<T>(demote: fn(&str) -> bool, f: impl FnOnce() -> T) -> T {
     struct Held {
         text: String,
         /// Whether a continuation belongs to a warning.
         in_warning: bool,
+        next: (sys::ggml_log_callback, *mut c_void),
     }
     unsafe extern "C" fn collect(
         level: sys::ggml_log_level,
         text: *const c_char,
-        held: *mut std::ffi::c_void,
+        held: *mut c_void,
     ) {
         if text.is_null() || held.is_null() {
             return;
         }
         // SAFETY: llama.cpp passes a NUL-terminated message and the pointer we gave it, which
-        // outlives the swap below.
+        // outlives the swap.
         let (msg, held) = unsafe {
             (
                 CStr::from_ptr(text).to_string_lossy(),
@@ -76,31 +129,28 @@ pub(crate) fn with_llama_warnings_collected<T>(f: impl FnOnce() -> T) -> (T, Vec
         held.in_warning = warning;
         if warning {
             held.text.push_str(&msg);
-        } else if level == sys::GGML_LOG_LEVEL_ERROR {
-            tracing::error!(target: "llama-cpp-2", "{}", msg.trim_end());
         } else {
-            tracing::debug!(target: "llama-cpp-2", "{}", msg.trim_end());
+            forward(held.next, level, &msg);
         }
     }
     init_backend();
-    let held = std::sync::Mutex::new(Held::default());
-    // SAFETY: a plain function pointer; `held` lives until the callback is swapped back below.
-    unsafe {
-        sys::llama_log_set(
-            Some(collect),
-            &held as *const std::sync::Mutex<Held> as *mut std::ffi::c_void,
-        )
-    };
-    let r = f();
-    llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());
+    let next = Callbacks::current().llama;
+    let held = std::sync::Mutex::new(Held {
+        text: String::new(),
+        in_warning: false,
+        next,
+    });
+    let r = with_log_callback(collect, &held as *const _ as *mut c_void, f);
     let text = held.into_inner().unwrap_or_else(|e| e.into_inner()).text;
-    let lines = text
-        .lines()
-        .map(str::trim)
-        .filter(|l| !l.is_empty())
-        .map(String::from)
-        .collect();
-    (r, lines)
+    for line in text.lines().map(str::trim).filter(|l| !l.is_empty()) {
+        let level = if demote(line) {
+            sys::GGML_LOG_LEVEL_DEBUG
+        } else {
+            sys::GGML_LOG_LEVEL_WARN
+        };
+        forward(next, level, &format!("{line}\n"));
+    }
+    r
 }
 
 /// ggml's own list of the CPU features it was compiled with ("CPU : SSE3 = 1 | AVX2 = 1 | ..."),
@@ -113,4 +163,60 @@ pub(crate) fn system_info() -> String {
         .to_string_lossy()
         .trim()
         .to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Mutex;
+
+    static SEEN: Mutex<Vec<(sys::ggml_log_level, String)>> = Mutex::new(Vec::new());
+
+    unsafe extern "C" fn capture(level: sys::ggml_log_level, text: *const c_char, _: *mut c_void) {
+        // SAFETY: `forward` passes a NUL-terminated string.
+        let t = unsafe { CStr::from_ptr(text) }
+            .to_string_lossy()
+            .into_owned();
+        // Other tests may log through llama.cpp meanwhile: keep this test's lines only.
+        if t.contains("joined-test") {
+            SEEN.lock().unwrap().push((level, t));
+        }
+    }
+
+    /// What llama.cpp's own logging does: the callback in place, called with one fragment.
+    fn emit(level: sys::ggml_log_level, text: &str) {
+        forward(Callbacks::current().llama, level, text);
+    }
+
+    #[test]
+    fn warnings_arrive_joined_the_demoted_at_debug_and_the_outer_callback_comes_back() {
+        with_log_callback(capture, std::ptr::null_mut(), || {
+            with_llama_warnings_joined(
+                |l| l.contains("falling back"),
+                || {
+                    emit(sys::GGML_LOG_LEVEL_WARN, "joined-test: t - ncols 24 ");
+                    emit(sys::GGML_LOG_LEVEL_WARN, "-> falling back to q5_0\n");
+                    emit(sys::GGML_LOG_LEVEL_INFO, "joined-test info\n");
+                    emit(sys::GGML_LOG_LEVEL_WARN, "joined-test other warning\n");
+                },
+            );
+            emit(sys::GGML_LOG_LEVEL_ERROR, "joined-test after\n");
+        });
+        let seen = SEEN.lock().unwrap().clone();
+        assert_eq!(
+            seen,
+            vec![
+                (sys::GGML_LOG_LEVEL_INFO, "joined-test info\n".to_string()),
+                (
+                    sys::GGML_LOG_LEVEL_DEBUG,
+                    "joined-test: t - ncols 24 -> falling back to q5_0\n".to_string()
+                ),
+                (
+                    sys::GGML_LOG_LEVEL_WARN,
+                    "joined-test other warning\n".to_string()
+                ),
+                (sys::GGML_LOG_LEVEL_ERROR, "joined-test after\n".to_string()),
+            ]
+        );
+    }
 }

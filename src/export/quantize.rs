@@ -143,11 +143,12 @@ pub fn quantize(
         pattern: std::ptr::null(),
         type_: sys::GGML_TYPE_COUNT,
     });
-    // The quantizer's per-tensor log goes to tracing (visible with -v), not to stderr; its
-    // shape fallbacks (one warning per tensor: hundreds on the 256M) become one line.
+    // The quantizer's per-tensor log goes to tracing (visible with -v), not to stderr; its shape
+    // fallbacks (one warning per tensor: hundreds on the 256M) go at debug level, leaving its
+    // own summary line ("N of M tensor(s) required fallback quantization").
     // SAFETY: plain C calls; every pointer (paths, patterns, table) outlives the call, and the
     // params struct comes from llama.cpp's own defaults.
-    let (rc, warnings) = crate::llama_backend::with_llama_warnings_collected(|| unsafe {
+    let rc = crate::llama_backend::with_llama_warnings_joined(is_fallback, || unsafe {
         let mut p = sys::llama_model_quantize_default_params();
         p.ftype = ftype;
         p.nthread = threads;
@@ -156,7 +157,6 @@ pub fn quantize(
         }
         sys::llama_model_quantize(c_src.as_ptr(), c_tmp.as_ptr(), &p)
     });
-    report_warnings(&warnings);
     if rc != 0 {
         let _ = std::fs::remove_file(&tmp);
         return Err(Error::Invalid(format!(
@@ -168,56 +168,14 @@ pub fn quantize(
     crate::fsutil::persist(&tmp, dst)
 }
 
-/// The quantizer's warnings: each shape fallback at debug level and one line counting them
-/// by type change; anything else as the warning it is.
-fn report_warnings(lines: &[String]) {
-    let mut fallbacks: std::collections::BTreeMap<String, usize> = Default::default();
-    for line in lines {
-        if let Some(change) = fallback_change(line) {
-            tracing::debug!(target: "llama-cpp-2", "{line}");
-            *fallbacks.entry(change).or_default() += 1;
-        } else if line.contains("required fallback quantization") {
-            tracing::debug!(target: "llama-cpp-2", "{line}");
-        } else {
-            tracing::warn!(target: "llama-cpp-2", "{line}");
-        }
-    }
-    if !fallbacks.is_empty() {
-        let n: usize = fallbacks.values().sum();
-        let by: Vec<String> = fallbacks.iter().map(|(c, k)| format!("{k} {c}")).collect();
-        tracing::info!(
-            "quantize: {n} tensors have rows the requested block size does not divide and took \
-             llama.cpp's fallback type ({}; -vv lists them)",
-            by.join(", ")
-        );
-    }
-}
-
-/// "q4_K -> q5_0" from llama.cpp's "... (required for type    q4_K) -> falling back to    q5_0".
-fn fallback_change(line: &str) -> Option<String> {
-    let (head, to) = line.split_once("-> falling back to")?;
-    let from = head.split("required for type").nth(1)?.split(')').next()?;
-    Some(format!("{} -> {}", from.trim(), to.trim()))
+/// llama.cpp's per-tensor shape-fallback warning ("... (required for type q4_K) -> falling back
+/// to q5_0", llama-quant.cpp `tensor_type_fallback`).
+fn is_fallback(line: &str) -> bool {
+    line.contains("-> falling back to")
 }
 
 #[cfg(test)]
 mod tests {
-    #[test]
-    fn fallback_warnings_read_as_type_changes() {
-        // llama.cpp's three calls for one tensor, joined (llama-quant.cpp tensor_type_fallback).
-        let line = "warning: blk.0.ffn_down.weight                - ncols   1536 not divisible by \
-                    256 (required for type    q4_K) -> falling back to    q5_0";
-        assert_eq!(fallback_change(line).as_deref(), Some("q4_K -> q5_0"));
-        let f16 = "warning: v.patch_embd.weight - ncols     24 not divisible by  32 (required for \
-                   type    q5_0) (WARNING: must use F16 due to unusual shape) -> falling back to     f16";
-        assert_eq!(fallback_change(f16).as_deref(), Some("q5_0 -> f16"));
-        assert_eq!(
-            fallback_change(
-                "llama_model_quantize_impl: 3 of 9 tensor(s) required fallback quantization"
-            ),
-            None
-        );
-    }
     use super::*;
 
     #[test]

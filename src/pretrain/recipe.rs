@@ -87,6 +87,15 @@ impl PretrainRecipe {
         if self.scene_seed == self.eval_seed {
             return Err("scene_seed and eval_seed must differ (held-out scenes)".into());
         }
+        // Frozen vars get zero gradients, which leave Adam's zero moments at zero, but AdamW's
+        // decoupled decay would still shrink them.
+        if t.frozen_tower_steps > 0 && self.optimizer.weight_decay != 0.0 {
+            return Err(
+                "train.frozen_tower_steps needs optimizer.weight_decay = 0 (the decay \
+                        would move the frozen tower)"
+                    .into(),
+            );
+        }
         self.optimizer.check()?;
         self.schedule.check()?;
         self.world.validate().map_err(|e| format!("[world]: {e}"))?;
@@ -119,5 +128,15 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("[world]"), "{e}");
+        let frozen = ["train.frozen_tower_steps=5".to_string()];
+        PretrainRecipe::parse(TINY, "t", &frozen).unwrap();
+        let decayed = [frozen[0].clone(), "optimizer.weight_decay=0.01".into()];
+        let e = PretrainRecipe::parse(TINY, "t", &decayed)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("frozen_tower_steps") && e.contains("weight_decay"),
+            "{e}"
+        );
     }
 }

@@ -90,8 +90,10 @@ impl ExpertDemo {
 /// (see `ExpertConfig::perturb_angular`). Once the expert stops, so does the perturbation, so
 /// a demonstration still ends at rest on the goal.
 struct PerturbedExpert {
-    cfg: SimConfig,
+    expert: ExpertPolicy,
     rng: ChaCha8Rng,
+    amplitude: f32,
+    max_angular: f32,
     offset: f32,
     /// Decisions left before a new offset is drawn.
     left: u64,
@@ -105,9 +107,11 @@ impl PerturbedExpert {
             .ceil()
             .max(1.0) as u64;
         PerturbedExpert {
-            cfg: cfg.clone(),
+            expert: ExpertPolicy::new(cfg),
             // Its own stream: the episode's layout draws stay as they were.
             rng: ChaCha8Rng::seed_from_u64(spec.seed ^ 0xD1A7_5EED),
+            amplitude: cfg.expert.perturb_angular,
+            max_angular: cfg.robot.max_angular,
             offset: 0.0,
             left: 0,
             hold,
@@ -121,23 +125,17 @@ impl SimPolicy for PerturbedExpert {
     }
 
     fn decide(&mut self, obs: &Observation<'_>) -> Result<Decision> {
-        let mut action = expert_command(obs.spec, obs.state.pose, &self.cfg);
+        let mut d = self.expert.decide(obs)?;
         if self.left == 0 {
-            let p = self.cfg.expert.perturb_angular;
-            self.offset = self.rng.random_range(-p..=p);
+            self.offset = self.rng.random_range(-self.amplitude..=self.amplitude);
             self.left = self.hold;
         }
         self.left -= 1;
-        if action != Action::ZERO {
-            let max = self.cfg.robot.max_angular;
-            action.angular_z = (action.angular_z + self.offset).clamp(-max, max);
+        if d.action != Action::ZERO {
+            d.action.angular_z =
+                (d.action.angular_z + self.offset).clamp(-self.max_angular, self.max_angular);
         }
-        Ok(Decision {
-            action,
-            tokens: Vec::new(),
-            refused: None,
-            timings: Default::default(),
-        })
+        Ok(d)
     }
 }
 
@@ -225,8 +223,16 @@ mod tests {
                 let steps: Vec<Step> = demo.steps(c).collect();
                 assert_eq!(steps.last().unwrap().action, Action::ZERO);
                 for (s, d) in steps.iter().zip(&demo.result.decisions) {
-                    assert_eq!(s.action, expert_command(&demo.spec, d.state.pose, c));
-                    executed_differs |= s.action != d.action;
+                    if c.expert.perturb_angular == 0.0 {
+                        // Unperturbed, the label is what was executed: datasets as before.
+                        assert_eq!(s.action, d.action, "episode {i} step {}", s.index);
+                    } else {
+                        // Perturbed, only the turn rate differs, by at most the amplitude.
+                        assert_eq!(s.action.linear_x, d.action.linear_x);
+                        let gap = (s.action.angular_z - d.action.angular_z).abs();
+                        assert!(gap <= c.expert.perturb_angular + 1e-6, "{gap}");
+                        executed_differs |= gap > 0.0;
+                    }
                 }
                 *turning += steps
                     .iter()
