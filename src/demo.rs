@@ -7,6 +7,7 @@ use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
 use crate::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
 use crate::pretrain::{pretrain, PretrainRecipe, MODEL_DIR};
+use crate::report::{Page, Tone};
 use crate::runtime::{open_policy, PolicySpec};
 use crate::sim::eval::{Sweep, SweepRow};
 use crate::sim::synth::{synthesize, SynthOptions};
@@ -608,6 +609,8 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                 .map(|s| s.total.as_secs_f64() * 1e3)
                 .collect();
             let summary = crate::runtime::bench::Summary::of(&ms)?;
+            crate::runtime::bench::page("Q4_K_M policy: end-to-end latency", &ms, None)?
+                .write(&reports.join("bench.html"))?;
             crate::fsutil::write_atomic(
                 &bench_file,
                 serde_json::to_string_pretty(&summary)
@@ -632,6 +635,36 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     );
     r.save()?;
     crate::fsutil::write_atomic(&out.join("demo.md"), markdown(&r.manifest).as_bytes())?;
+    let mut stage_pages = vec![
+        (
+            pre_run.join("report.html"),
+            "pretraining: loss and held-out answers".to_string(),
+        ),
+        (
+            run.join("report.html"),
+            "LoRA fine-tune: loss, eval loss and token accuracy".to_string(),
+        ),
+    ];
+    stage_pages.extend(QUANTS.iter().map(|q| {
+        (
+            reports
+                .join(format!("validate-{}", q.suffix()))
+                .join("report.html"),
+            format!(
+                "drift of the {} export against the FP32 reference",
+                q.suffix()
+            ),
+        )
+    }));
+    stage_pages.push((
+        sim_dir.join("sim.html"),
+        "closed loop: success against latency".into(),
+    ));
+    stage_pages.push((
+        reports.join("bench.html"),
+        "bench: latency of the Q4_K_M policy".into(),
+    ));
+    page(&r.manifest, out, &stage_pages).write(&out.join("demo.html"))?;
     Ok(r.manifest)
 }
 
@@ -707,28 +740,57 @@ fn opt<T>(v: Option<T>, f: impl Fn(T) -> String) -> String {
     v.map_or("-".into(), f)
 }
 
+/// One table row's cells, for the Markdown and the HTML tables.
+fn row_cells(r: &TableRow) -> Vec<String> {
+    let acc = match (r.token_accuracy, r.baseline_token_accuracy) {
+        (Some(a), Some(b)) => format!("{a:.3} ({b:.3})"),
+        (Some(a), None) => format!("{a:.3}"),
+        _ => "-".into(),
+    };
+    let mae = match (r.mae, r.baseline_mae) {
+        (Some(a), Some(b)) => format!("{:.4} / {:.4} ({:.4} / {:.4})", a[0], a[1], b[0], b[1]),
+        (Some(a), None) => format!("{:.4} / {:.4}", a[0], a[1]),
+        _ => "-".into(),
+    };
+    vec![
+        r.policy.clone(),
+        acc,
+        mae,
+        opt(r.agreement_with_fp32, |a| format!("{:.1} %", 100.0 * a)),
+        opt(r.gate, |g| if g { "pass".into() } else { "fail".into() }),
+        opt(r.sim_success, |x| format!("{:.0} %", 100.0 * x)),
+        opt(r.latency_ms, |x| format!("{x:.1} ms")),
+        opt(r.bytes, |b| format!("{:.1} MB", b as f64 / 1e6)),
+    ]
+}
+
+const TABLE_HEAD: [&str; 8] = [
+    "policy",
+    "token acc (baseline)",
+    "MAE linear_x / angular_z (baseline)",
+    "agreement with FP32",
+    "drift gate",
+    "sim success @ 0 ms",
+    "latency (mean)",
+    "size",
+];
+
+fn verdict_word(m: &RunManifest) -> &'static str {
+    match m.verdict {
+        Some(true) => "PASS",
+        Some(false) => "FAIL",
+        None => "not run",
+    }
+}
+
 pub fn markdown(m: &RunManifest) -> String {
-    let mut s = String::from("# litevla demo\n\n| policy | token acc (baseline) | MAE linear_x / angular_z (baseline) | agreement with FP32 | drift gate | sim success @ 0 ms | latency (mean) | size |\n|---|---|---|---|---|---|---|---|\n");
+    let mut s = format!(
+        "# litevla demo\n\n| {} |\n|{}\n",
+        TABLE_HEAD.join(" | "),
+        "---|".repeat(TABLE_HEAD.len())
+    );
     for r in &m.table {
-        let acc = match (r.token_accuracy, r.baseline_token_accuracy) {
-            (Some(a), Some(b)) => format!("{a:.3} ({b:.3})"),
-            (Some(a), None) => format!("{a:.3}"),
-            _ => "-".into(),
-        };
-        let mae = match (r.mae, r.baseline_mae) {
-            (Some(a), Some(b)) => format!("{:.4} / {:.4} ({:.4} / {:.4})", a[0], a[1], b[0], b[1]),
-            (Some(a), None) => format!("{:.4} / {:.4}", a[0], a[1]),
-            _ => "-".into(),
-        };
-        s.push_str(&format!(
-            "| {} | {acc} | {mae} | {} | {} | {} | {} | {} |\n",
-            r.policy,
-            opt(r.agreement_with_fp32, |a| format!("{:.1} %", 100.0 * a)),
-            opt(r.gate, |g| if g { "pass".into() } else { "fail".into() }),
-            opt(r.sim_success, |x| format!("{:.0} %", 100.0 * x)),
-            opt(r.latency_ms, |x| format!("{x:.1} ms")),
-            opt(r.bytes, |b| format!("{:.1} MB", b as f64 / 1e6)),
-        ));
+        s.push_str(&format!("| {} |\n", row_cells(r).join(" | ")));
     }
     s.push_str("\n| stage | seconds | skipped |\n|---|---|---|\n");
     for st in &m.stages {
@@ -739,13 +801,54 @@ pub fn markdown(m: &RunManifest) -> String {
     }
     s.push_str(&format!(
         "\nDrift gate (F32 and Q8_0 must pass; Q4_K_M is reported): **{}**\n",
-        match m.verdict {
-            Some(true) => "PASS",
-            Some(false) => "FAIL",
-            None => "not run",
-        }
+        verdict_word(m)
     ));
     s
+}
+
+/// The demo's page: the gate's verdict, the table, the stages' times, and a link to every
+/// stage's own page (path, what it shows) that this run has, relative to `out`.
+pub fn page(m: &RunManifest, out: &Path, stage_pages: &[(PathBuf, String)]) -> Page {
+    let mut page = Page::new("litevla demo");
+    let failed: Vec<&str> = m
+        .table
+        .iter()
+        .filter(|r| r.gate == Some(false))
+        .map(|r| r.policy.as_str())
+        .collect();
+    match m.verdict {
+        Some(true) => page.verdict(Tone::Pass, "the drift gate passes: F32 and Q8_0 act like the FP32 reference (Q4_K_M is reported, not gated)"),
+        Some(false) => page.verdict(Tone::Fail, format!("the drift gate fails for {}", failed.join(", "))),
+        None => page.verdict(Tone::Info, "the drift gate did not run"),
+    };
+    page.table(
+        &TABLE_HEAD,
+        &m.table.iter().map(row_cells).collect::<Vec<_>>(),
+    );
+    let pages: Vec<(String, String, String)> = stage_pages
+        .iter()
+        .filter(|(path, _)| path.is_file())
+        .map(|(path, label)| {
+            let rel = path.strip_prefix(out).unwrap_or(path);
+            (rel.display().to_string(), label.clone(), String::new())
+        })
+        .collect();
+    page.section("Stages");
+    page.links(&pages);
+    page.table(
+        &["stage", "seconds", "skipped"],
+        &m.stages
+            .iter()
+            .map(|st| {
+                vec![
+                    st.name.clone(),
+                    format!("{:.1}", st.seconds),
+                    st.skipped.to_string(),
+                ]
+            })
+            .collect::<Vec<_>>(),
+    );
+    page
 }
 
 #[cfg(test)]

@@ -235,8 +235,9 @@ fn stats_match_numpy() {
     }
     s.save(&d).unwrap();
     assert_eq!(ds.stats().unwrap(), s);
-    let svg = std::fs::read_to_string(d.join("stats.svg")).unwrap();
+    let svg = std::fs::read_to_string(d.join("stats_angular_z.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("angular_z"));
+    assert!(d.join("stats_linear_x.png").is_file());
     let q = s.quantile_ranges();
     assert_eq!(q[0], Interval::new(s.dims[0].q01, s.dims[0].q99));
 }

@@ -266,7 +266,7 @@ fn cli_import_then_stats() {
     assert!(text.contains("7 frames in 2 episodes"), "{text}");
     let text = run(&["data", "stats", o, "--split", "all"]);
     assert!(text.contains("q99") && text.contains("angular_z"), "{text}");
-    assert!(out.join("stats.json").exists() && out.join("stats.svg").exists());
+    assert!(out.join("stats.json").exists() && out.join("stats_linear_x.svg").exists());
     let bad = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
         .args([
             "data",

@@ -1,6 +1,8 @@
 //! `litevla demo --quick` end to end (the CI size), its run manifest and stage skipping, and
 //! the drift gate refusing damaged candidates made from the demo's own model.
 
+mod common;
+
 use litevla::export::quantize::type_name;
 use std::path::Path;
 use std::process::Command;
@@ -144,10 +146,14 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     for f in [
         "demo.md",
         "reports/sim/success_vs_latency.svg",
+        "reports/sim/success_vs_latency.png",
         "reports/validate-q4_k_m/report.md",
+        "reports/validate-q4_k_m/heatmap_angular_z.png",
+        "checkpoints/demo/loss.png",
     ] {
         assert!(out.join(f).is_file(), "{f}");
     }
+    pages_open_in_a_browser(&out);
 
     // Nothing changed: every stage is skipped and the outputs keep their hashes.
     let again = litevla(&["demo", "--quick", "--out", o]);
@@ -212,6 +218,28 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     );
     assert!(report.join("error_histogram.svg").is_file());
     assert!(report.join("worst").read_dir().unwrap().next().is_some());
+    let html = std::fs::read_to_string(report.join("report.html")).unwrap();
+    let verdict = html
+        .find("class=\"verdict fail\"")
+        .expect("a failing verdict");
+    assert!(
+        verdict < html.find("<h2>").unwrap(),
+        "the verdict comes first"
+    );
+    assert!(html.contains("act differently from the reference"));
+    // Each worst frame drawn with the three actions, beside its copy, and inline on the page.
+    let drawn = std::fs::read_dir(report.join("worst"))
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .ends_with("-actions.png")
+        })
+        .count();
+    assert!(drawn > 0);
+    assert_eq!(html.matches("<div class=\"card\"><img").count(), drawn);
 
     // 2. A wrong action contract (another clamp margin): refused before any frame, exit 2.
     let mut wrong = json(&merged.join("action_contract.json"));
@@ -716,6 +744,61 @@ fn export_tb(model: &str, out: &Path, args: &[&str]) {
     assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
 }
 
+/// Every page the quick demo wrote, rendered in headless Chromium: no console error, every
+/// image decoded, the charts inline. The demo's own page and its rendering are kept as CI
+/// artifacts in `$LITEVLA_CI_ARTIFACTS` when set.
+fn pages_open_in_a_browser(out: &Path) {
+    let demo = std::fs::read_to_string(out.join("demo.html")).unwrap();
+    let pages = [
+        "demo.html",
+        "checkpoints/tiny-pretrain/report.html",
+        "checkpoints/demo/report.html",
+        "reports/validate-f32/report.html",
+        "reports/validate-q8_0/report.html",
+        "reports/validate-q4_k_m/report.html",
+        "reports/sim/sim.html",
+        "reports/bench.html",
+    ];
+    for page in &pages[1..] {
+        if out.join(page).is_file() {
+            assert!(
+                demo.contains(&format!("href=\"{page}\"")),
+                "demo.html links {page}"
+            );
+        }
+    }
+    for page in [
+        "checkpoints/demo/report.html",
+        "reports/sim/sim.html",
+        "reports/bench.html",
+    ] {
+        let html = std::fs::read_to_string(out.join(page)).unwrap();
+        assert!(
+            html.contains("<svg") && html.contains("class=\"verdict"),
+            "{page}"
+        );
+    }
+    let Some(browser) = common::browser::chromium_or_skip() else {
+        return;
+    };
+    for page in pages {
+        let path = out.join(page);
+        if !path.is_file() {
+            assert_ne!(page, "demo.html");
+            continue;
+        }
+        let png = path.with_extension("png");
+        common::browser::render_and_check(&browser, &path, &png, 2400);
+    }
+    if let Some(dir) = std::env::var_os("LITEVLA_CI_ARTIFACTS") {
+        let dir = Path::new(&dir).join("quick-demo");
+        std::fs::create_dir_all(&dir).unwrap();
+        for f in ["demo.html", "demo.png"] {
+            std::fs::copy(out.join(f), dir.join(f)).unwrap();
+        }
+    }
+}
+
 /// `validate --sensitivity` on the untrained base under the trained contract: random weights
 /// decide on tiny logit margins, so an all-Q2_K file fails the gate and the search has to
 /// promote tensors to Q8_0 until it passes.
@@ -756,6 +839,16 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
         String::from_utf8_lossy(&run.stderr)
     );
     let s = json(&sens.join("sensitivity.json"));
+    for f in ["sensitivity_groups.png", "sensitivity_sizes.svg"] {
+        assert!(sens.join(f).is_file(), "{f}");
+    }
+    if let Some(browser) = common::browser::chromium_or_skip() {
+        let page = sens.join("sensitivity.html");
+        common::browser::render_and_check(&browser, &page, &sens.join("sensitivity.png"), 2400);
+        assert!(std::fs::read_to_string(&page)
+            .unwrap()
+            .contains("class=\"verdict pass\""));
+    }
     let files = s["files"].as_array().unwrap();
     let names: Vec<&str> = files.iter().map(|f| f["name"].as_str().unwrap()).collect();
     assert_eq!(names, ["f32", "q8_0", "q4_k_m", "all q2_k"]);

@@ -283,6 +283,7 @@ fn bench_writes_the_report_for_both_engines() {
     for (model, runs) in [(gguf.clone(), 4), (f.checkpoint.clone(), 2)] {
         let json = tmp.path().join("report.json");
         let svg = tmp.path().join("hist.svg");
+        let html = tmp.path().join("bench.html");
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
             .arg("bench")
             .arg("--model")
@@ -302,6 +303,8 @@ fn bench_writes_the_report_for_both_engines() {
             .arg(&json)
             .arg("--plot")
             .arg(&svg)
+            .arg("--html")
+            .arg(&html)
             .output()
             .unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
@@ -346,6 +349,13 @@ fn bench_writes_the_report_for_both_engines() {
             .all(|p| p["median_ms"].is_null() && p["note"].is_string()));
         let plot = std::fs::read_to_string(&svg).unwrap();
         assert!(plot.starts_with("<svg") && plot.matches("<rect").count() > 1);
+        // The median and p99 are marked (and named with their values) on the histogram.
+        let p50 = format!("p50 {p50:.1} ms");
+        assert!(plot.contains(&p50), "{p50}");
+        assert!(tmp.path().join("hist.png").is_file());
+        let page = std::fs::read_to_string(&html).unwrap();
+        assert!(page.contains("class=\"verdict info\"") && page.contains(&p50));
+        assert!(page.contains("peer "), "the text table is on the page");
     }
 }
 

@@ -78,8 +78,12 @@ fn expert_reports_its_success_rate() {
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(s["episodes"], 6);
     assert!(s["success_rate"].as_f64().unwrap() >= 0.8);
-    assert_eq!(
-        std::fs::read_dir(dir.path().join("plots")).unwrap().count(),
-        6
-    );
+    // One trajectory per episode, each as SVG with its PNG twin.
+    for ext in ["svg", "png"] {
+        let n = std::fs::read_dir(dir.path().join("plots"))
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().path().extension().unwrap() == ext)
+            .count();
+        assert_eq!(n, 6, "{ext} plots");
+    }
 }

@@ -28,9 +28,12 @@ pub struct BenchArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Write an SVG histogram of the end-to-end latencies here.
+    /// Write a histogram of the end-to-end latencies here (SVG, with a PNG twin beside it).
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Write the report as one self-contained HTML page here.
+    #[arg(long)]
+    pub html: Option<PathBuf>,
     /// Also measure the peers (stock llama-mtmd-cli, HF transformers FP32) on the first frame.
     #[arg(long)]
     pub peers: bool,
@@ -149,9 +152,17 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
         let json = serde_json::to_string_pretty(&report).expect("report serializes");
         crate::fsutil::write_atomic(p, json.as_bytes())?;
     }
+    let title = format!("{} end-to-end latency", a.policy.model);
     if let Some(p) = &a.plot {
-        let title = format!("{} end-to-end latency", a.policy.model);
-        crate::fsutil::write_atomic(p, histogram_svg(&report.runs_ms, &title).as_bytes())?;
+        let svg = histogram_svg(&report.runs_ms, &title)?;
+        crate::fsutil::write_atomic(p, svg.as_bytes())?;
+        crate::fsutil::write_atomic(
+            &p.with_extension("png"),
+            &crate::report::png::svg_to_png(&svg)?,
+        )?;
+    }
+    if let Some(p) = &a.html {
+        crate::runtime::bench::page(&title, &report.runs_ms, Some(&report.table()))?.write(p)?;
     }
     Ok(ExitCode::SUCCESS)
 }

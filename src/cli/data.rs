@@ -19,7 +19,7 @@ pub struct DataArgs {
 pub enum DataCommand {
     /// Validate a dataset: every problem with file and line; exit 1 if there is any.
     Check { dir: PathBuf },
-    /// Action statistics (min/max/mean/std/q01/q99) -> DIR/stats.json and DIR/stats.svg.
+    /// Action statistics (min/max/mean/std/q01/q99) -> DIR/stats.json and DIR/stats_<dimension>.svg/.png.
     Stats {
         dir: PathBuf,
         /// Split to compute on (the codec's ranges should come from train).

@@ -48,7 +48,7 @@ pub struct EvalArgs {
     /// are not the training demonstrations.
     #[arg(long, default_value_t = 1000)]
     seed: u64,
-    /// Report folder: sim.json, sim.md, success_vs_latency.svg.
+    /// Report folder: sim.json, sim.md, sim.html, success_vs_latency.svg/.png.
     #[arg(long, default_value = "reports/sim")]
     out: PathBuf,
     #[command(flatten)]

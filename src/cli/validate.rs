@@ -67,7 +67,7 @@ pub struct ValidateArgs {
     /// Largest p99 error of one dimension, `DIM=VALUE` in its unit (repeatable).
     #[arg(long)]
     pub max_abs_error: Vec<String>,
-    /// Report folder (report.json, report.md, plots, worst frames, and on every verdict
+    /// Report folder (report.json, report.md, report.html, charts, worst frames, and on every verdict
     /// release.json, the record binding it to the candidate's bytes); default
     /// reports/validate, or reports/sensitivity with `--sensitivity`.
     #[arg(long)]

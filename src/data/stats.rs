@@ -1,5 +1,5 @@
 //! Per-dimension action statistics (`stats.json`), the source of the bins codec's q01/q99
-//! ranges, and a histogram plot for people (`stats.svg`).
+//! ranges, and a histogram per dimension for people (`stats_<dimension>.svg` / `.png`).
 
 use super::reader::{read_text, Dataset};
 use super::split::Split;
@@ -12,8 +12,8 @@ use std::io::Read;
 use std::path::Path;
 
 pub const STATS_VERSION: u32 = 1;
-/// The histogram plot written beside `stats.json`.
-pub const STATS_PLOT_FILE: &str = "stats.svg";
+/// The histograms written beside `stats.json`: `stats_<dimension>.svg` and `.png`.
+pub const STATS_PLOT_PREFIX: &str = "stats_";
 const HIST_BINS: usize = 40;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -133,11 +133,15 @@ impl ActionStats {
         std::array::from_fn(|d| Interval::new(self.dims[d].q01, self.dims[d].q99))
     }
 
-    /// Writes `stats.json` and `stats.svg` into `root`, each atomically.
+    /// Writes `stats.json` and each dimension's histogram (SVG + PNG) into `root`, each
+    /// atomically.
     pub fn save(&self, root: &Path) -> Result<()> {
         let json = serde_json::to_string_pretty(self).expect("stats serialize");
         crate::fsutil::write_atomic(&root.join(STATS_FILE), json.as_bytes())?;
-        crate::fsutil::write_atomic(&root.join(STATS_PLOT_FILE), self.svg().as_bytes())
+        for (stem, svg) in self.charts()? {
+            crate::report::write_chart(root, &stem, &svg)?;
+        }
+        Ok(())
     }
 
     pub fn load(root: &Path) -> Result<Self> {
@@ -161,65 +165,29 @@ impl ActionStats {
         Ok(s)
     }
 
-    /// One histogram panel per dimension, q01/q99 marked, as a standalone SVG.
-    pub fn svg(&self) -> String {
-        // Panel geometry: title lines above the bars (from `y0`), axis labels below.
-        let (pw, pad, y0, h) = (380.0, 30.0, 40.0, 160.0);
-        let mut s = format!(
-            "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{}\" height=\"{}\" \
-             font-family=\"sans-serif\" font-size=\"11\">\n<rect width=\"100%\" \
-             height=\"100%\" fill=\"white\"/>\n",
-            pw * self.dims.len() as f64,
-            y0 + h + 24.0
-        );
-        for (i, d) in self.dims.iter().enumerate() {
-            let x0 = i as f64 * pw + pad;
-            let w = pw - 2.0 * pad;
-            let top = *d.histogram.iter().max().unwrap_or(&1).max(&1) as f64;
-            let bw = w / d.histogram.len() as f64;
-            for (k, &c) in d.histogram.iter().enumerate() {
-                let bh = h * c as f64 / top;
-                s += &format!(
-                    "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{bh:.1}\" \
-                     fill=\"#4a7fb5\"/>\n",
-                    x0 + k as f64 * bw,
-                    y0 + h - bh,
-                    (bw - 1.0).max(0.5)
-                );
-            }
-            let span = (d.max - d.min) as f64;
-            for q in [d.q01, d.q99] {
-                let x = x0
-                    + if span > 0.0 {
-                        w * (q - d.min) as f64 / span
-                    } else {
-                        0.0
-                    };
-                s += &format!(
-                    "<line x1=\"{x:.1}\" y1=\"{y0}\" x2=\"{x:.1}\" y2=\"{}\" \
-                     stroke=\"#d04040\" stroke-dasharray=\"4 3\"/>\n",
-                    y0 + h
-                );
-            }
-            let base = y0 + h + 16.0;
-            s += &format!(
-                "<text x=\"{x0}\" y=\"14\" font-weight=\"bold\">{} ({}), {} frames</text>\n\
-                 <text x=\"{x0}\" y=\"30\">mean {:.3}  std {:.3}  q01 {:.3}  q99 {:.3} \
-                 (dashed)</text>\n<text x=\"{x0}\" y=\"{base}\">{:.3}</text>\n\
-                 <text x=\"{:.1}\" y=\"{base}\" text-anchor=\"end\">{:.3}</text>\n",
-                d.name,
-                d.unit,
-                self.frames,
-                d.mean,
-                d.std,
-                d.q01,
-                d.q99,
-                d.min,
-                x0 + w,
-                d.max
-            );
-        }
-        s + "</svg>\n"
+    /// One histogram per dimension with q01 and q99 marked: (file stem, SVG).
+    pub fn charts(&self) -> Result<Vec<(String, String)>> {
+        self.dims
+            .iter()
+            .map(|d| {
+                let width = ((d.max - d.min) as f64 / d.histogram.len().max(1) as f64).max(1e-9);
+                let svg = crate::report::chart::histogram(&crate::report::Histogram {
+                    title: format!(
+                        "{} ({}), {} frames: mean {:.3}, std {:.3}",
+                        d.name, d.unit, self.frames, d.mean, d.std
+                    ),
+                    x: crate::report::Axis::new(format!("{} ({})", d.name, d.unit)),
+                    lo: d.min as f64,
+                    width,
+                    series: vec![("frames".into(), d.histogram.clone())],
+                    marks: vec![
+                        (format!("q01 {:.3}", d.q01), d.q01 as f64),
+                        (format!("q99 {:.3}", d.q99), d.q99 as f64),
+                    ],
+                })?;
+                Ok((format!("{STATS_PLOT_PREFIX}{}", d.name), svg))
+            })
+            .collect()
     }
 }
 

@@ -16,7 +16,7 @@ pub struct PretrainRecipe {
     /// Base checkpoint (Idefics3, HF layout or Hub id): every weight is trained.
     pub base_model: String,
     /// Run folder: `model/` (the pretrained checkpoint, HF layout), checkpoints,
-    /// metrics.jsonl, loss.svg, summary.json.
+    /// metrics.jsonl, loss.svg/.png, report.html, summary.json.
     pub output: PathBuf,
     /// Master seed of the training scenes (scene k: `episode_seed(scene_seed, k)`); keep it
     /// apart from the fine-tuning and evaluation seeds.

@@ -8,7 +8,8 @@ use crate::model::{LoadedModel, Mode};
 use crate::sim::qa::{parse_bearing, Qa, QuestionKind, Scene};
 use crate::sim::{episode_seed, SimConfig};
 use crate::train::checkpoint::{
-    checkpoints, clip, loss_svg, mix, save_checkpoint, start_or_resume, step_bar, MetricsLog,
+    checkpoints, clip, mix, save_checkpoint, start_or_resume, step_bar, write_run_report,
+    MetricsLog, RunPage,
 };
 use crate::train::optim::AdamW;
 use crate::train::trainer::supervised_logits;
@@ -43,6 +44,49 @@ pub struct QaEvaluation {
     pub bearing_baseline_mae_deg: f64,
     /// Of those answers, how many stated no readable bearing.
     pub bearing_unreadable: usize,
+}
+
+/// The pretraining page: the held-out answers, bearing against the constant "ahead".
+fn run_page(e: &QaEvaluation, steps: u64) -> RunPage<'static> {
+    let mut rows = vec![
+        vec![
+            "loss (answer-token NLL)".into(),
+            format!("{:.4}", e.loss),
+            String::new(),
+        ],
+        vec![
+            "token accuracy".into(),
+            format!("{:.3}", e.token_accuracy),
+            String::new(),
+        ],
+        vec![
+            "bearing MAE (degrees)".into(),
+            format!("{:.1}", e.bearing_mae_deg),
+            format!("{:.1} (constant \"ahead\")", e.bearing_baseline_mae_deg),
+        ],
+        vec![
+            "unreadable bearings".into(),
+            e.bearing_unreadable.to_string(),
+            String::new(),
+        ],
+    ];
+    rows.extend(e.exact.iter().map(|(k, v)| {
+        vec![
+            format!("exact answers: {k}"),
+            format!("{v:.3}"),
+            String::new(),
+        ]
+    }));
+    RunPage {
+        title: "Pretraining on scene questions",
+        loss: "answer-token NLL",
+        verdict: format!(
+            "after {steps} steps on {} held-out scenes ({} questions): bearing MAE {:.1} degrees against {:.1} for the constant \"ahead\", token accuracy {:.3}",
+            e.scenes, e.questions, e.bearing_mae_deg, e.bearing_baseline_mae_deg, e.token_accuracy
+        ),
+        head: &["metric", "model", "baseline"],
+        rows,
+    }
 }
 
 #[derive(Debug)]
@@ -205,10 +249,7 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
         }
     }
     staging.commit()?;
-    crate::fsutil::write_atomic(
-        &out.join("loss.svg"),
-        loss_svg("pretraining loss (answer-token NLL)", &state.losses).as_bytes(),
-    )?;
+    write_run_report(out, &state.losses, run_page(&eval, state.step))?;
     let record = RunRecord {
         base_model: recipe.base_model.clone(),
         scene_seed: recipe.scene_seed,

@@ -378,17 +378,71 @@ impl Report {
     }
 }
 
-/// A histogram of the end-to-end latencies, 30 equal bins from the fastest to the slowest run.
-pub fn histogram_svg(runs_ms: &[f64], title: &str) -> String {
+/// A histogram of the end-to-end latencies, 30 equal bins from the fastest to the slowest run,
+/// with the median and p99 marked.
+pub fn histogram_svg(runs_ms: &[f64], title: &str) -> Result<String> {
     const BINS: usize = 30;
-    let lo = runs_ms.iter().copied().fold(f64::MAX, f64::min);
-    let hi = runs_ms.iter().copied().fold(f64::MIN, f64::max);
-    let width = ((hi - lo) / BINS as f64).max(1e-3);
+    let s = Summary::of(runs_ms)?;
+    let width = ((s.max_ms - s.min_ms) / BINS as f64).max(1e-3);
     let mut counts = vec![0u64; BINS];
     for &x in runs_ms {
-        counts[(((x - lo) / width) as usize).min(BINS - 1)] += 1;
+        counts[(((x - s.min_ms) / width) as usize).min(BINS - 1)] += 1;
     }
-    crate::plot::histogram(title, "ms per frame", lo, width, &[("runs", counts)])
+    crate::report::chart::histogram(&crate::report::Histogram {
+        title: title.into(),
+        x: crate::report::Axis::new("end-to-end ms per frame"),
+        lo: s.min_ms,
+        width,
+        series: vec![(format!("{} runs", runs_ms.len()), counts)],
+        marks: vec![
+            (format!("p50 {:.1} ms", s.p50_ms), s.p50_ms),
+            (format!("p99 {:.1} ms", s.p99_ms), s.p99_ms),
+        ],
+    })
+}
+
+/// The bench's HTML page: the latency in one sentence (beside the paper's), the summary, the
+/// histogram, and `details` (the full text table) as given.
+pub fn page(title: &str, runs_ms: &[f64], details: Option<&str>) -> Result<crate::report::Page> {
+    let s = Summary::of(runs_ms)?;
+    let mut page = crate::report::Page::new(title);
+    page.verdict(
+        crate::report::Tone::Info,
+        format!(
+            "median {:.1} ms per frame (p99 {:.1} ms, p99/p50 {:.3}), {:.1} Hz over {} runs; the paper's Orin figure is 150.5 ms mean, 6.6 Hz",
+            s.p50_ms,
+            s.p99_ms,
+            s.p99_ms / s.p50_ms,
+            s.hz,
+            s.runs
+        ),
+    );
+    let f = |v: f64| format!("{v:.2}");
+    page.table(
+        &[
+            "runs", "mean ms", "std ms", "min ms", "p50 ms", "p95 ms", "p99 ms", "max ms", "Hz",
+        ],
+        &[vec![
+            s.runs.to_string(),
+            f(s.mean_ms),
+            f(s.std_ms),
+            f(s.min_ms),
+            f(s.p50_ms),
+            f(s.p95_ms),
+            f(s.p99_ms),
+            f(s.max_ms),
+            format!("{:.2}", s.hz),
+        ]],
+    );
+    page.chart(
+        &histogram_svg(runs_ms, title)?,
+        "Frames by end-to-end latency (read, decode, encode, prefill, decode tokens).",
+    );
+    if let Some(d) = details {
+        page.section("Details");
+        page.code(d);
+    }
+    Ok(page)
 }
 
 /// The work every peer repeats: the same frame file, instruction, answer length and threads.

@@ -4,6 +4,7 @@
 use super::config::SimConfig;
 use super::episode::{episode_seed, sample_episode};
 use super::runner::{run_episode, summarize, EvalSummary, Latency, SimPolicy};
+use crate::report::{chart, Axis, LineChart, Marker, Page, Series, Tone};
 use crate::Result;
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
@@ -85,19 +86,87 @@ impl Sweep<'_> {
         Ok(())
     }
 
-    /// `sim.json`, `sim.md` and `success_vs_latency.svg` in `dir`; returns the Markdown.
+    /// `sim.json`, `sim.md`, `sim.html` and the success-against-latency chart (SVG + PNG) in
+    /// `dir`; returns the Markdown.
     pub fn write(&self, dir: &std::path::Path, rows: &[SweepRow]) -> Result<String> {
         std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
         let md = markdown(rows, self.episodes, self.seed);
         let json = serde_json::to_string_pretty(rows).expect("rows serialize");
         crate::fsutil::write_atomic(&dir.join("sim.json"), json.as_bytes())?;
         crate::fsutil::write_atomic(&dir.join("sim.md"), md.as_bytes())?;
-        crate::fsutil::write_atomic(
-            &dir.join("success_vs_latency.svg"),
-            sweep_svg(rows).as_bytes(),
-        )?;
+        let svg = sweep_svg(rows)?;
+        crate::report::write_chart(dir, "success_vs_latency", &svg)?;
+        let mut page = Page::new("Closed loop in the synthetic world");
+        page.verdict(Tone::Info, verdict_sentence(rows));
+        page.text(&format!(
+            "{} episodes (seed {}), each policy on the same worlds at each latency; the decision is applied that long after its frame was taken.",
+            self.episodes, self.seed
+        ));
+        page.table(
+            &[
+                "policy",
+                "latency",
+                "success",
+                "go-to success",
+                "mean time to goal",
+                "episodes with collision",
+                "refusals",
+                "mean latency",
+            ],
+            &rows.iter().map(row_cells).collect::<Vec<_>>(),
+        );
+        if rows.iter().any(|r| r.latency_ms.is_some()) {
+            page.chart(
+                &svg,
+                "Success rate of every policy at each injected latency.",
+            );
+        }
+        page.write(&dir.join("sim.html"))?;
         Ok(md)
     }
+}
+
+/// Each policy's success at its lowest latency, in one sentence.
+fn verdict_sentence(rows: &[SweepRow]) -> String {
+    let mut seen: Vec<&str> = Vec::new();
+    let mut parts = Vec::new();
+    for r in rows {
+        if seen.contains(&r.policy.as_str()) {
+            continue;
+        }
+        seen.push(&r.policy);
+        let s = &r.summary;
+        parts.push(format!(
+            "{} {}/{} ({}/{} go-to) at {}",
+            r.policy,
+            s.successes,
+            s.episodes,
+            s.goto_successes,
+            s.goto_episodes,
+            r.latency_label()
+        ));
+    }
+    format!("successes: {}", parts.join("; "))
+}
+
+fn row_cells(r: &SweepRow) -> Vec<String> {
+    let s = &r.summary;
+    vec![
+        r.policy.clone(),
+        r.latency_label(),
+        format!(
+            "{}/{} ({:.0} %)",
+            s.successes,
+            s.episodes,
+            100.0 * s.success_rate
+        ),
+        format!("{}/{}", s.goto_successes, s.goto_episodes),
+        s.mean_time_to_goal_s
+            .map_or("n/a".into(), |t| format!("{t:.2} s")),
+        s.episodes_with_collision.to_string(),
+        s.refusals.to_string(),
+        format!("{:.0} ms", 1000.0 * s.mean_latency_s),
+    ]
 }
 
 /// The latency to run at: a fixed injection, or `None` for measured.
@@ -108,35 +177,38 @@ pub fn latency_of(ms: Option<u64>) -> Latency {
     }
 }
 
-/// Success rate against injected latency, one line per policy (measured rows are left out:
-/// they have no fixed x).
-pub fn sweep_svg(rows: &[SweepRow]) -> String {
+/// Success rate against injected latency, one line and marker shape per policy (measured rows
+/// are left out: they have no fixed x).
+pub fn sweep_svg(rows: &[SweepRow]) -> Result<String> {
     let mut names: Vec<&str> = Vec::new();
     for r in rows {
         if !names.contains(&r.policy.as_str()) {
             names.push(&r.policy);
         }
     }
-    let series: Vec<crate::plot::Series> = names
+    let series = names
         .iter()
-        .map(|&name| crate::plot::Series {
-            name,
-            points: rows
+        .enumerate()
+        .map(|(i, &name)| {
+            let points = rows
                 .iter()
                 .filter(|r| r.policy == name)
                 .filter_map(|r| {
                     r.latency_ms
                         .map(|ms| (ms as f64, r.summary.success_rate as f64))
                 })
-                .collect(),
+                .collect();
+            Series::line(name, points).marker(Marker::nth(i))
         })
         .collect();
-    crate::plot::line_chart(
-        "closed-loop success against decision latency",
-        "latency (ms)",
-        "success rate",
-        &series,
-    )
+    chart::line_chart(&LineChart {
+        title: "closed-loop success against decision latency".into(),
+        x: Axis::new("injected latency (ms)").integer(),
+        y: Axis::new("success rate").range(0.0, 1.05),
+        y2: None,
+        series,
+        hlines: Vec::new(),
+    })
 }
 
 /// The results as a Markdown table.
@@ -147,23 +219,7 @@ pub fn markdown(rows: &[SweepRow], episodes: u64, seed: u64) -> String {
          |---|---|---|---|---|---|---|---|\n"
     );
     for r in rows {
-        let s = &r.summary;
-        let _ = writeln!(
-            out,
-            "| {} | {} | {}/{} ({:.0} %) | {}/{} | {} | {} | {} | {:.0} ms |",
-            r.policy,
-            r.latency_label(),
-            s.successes,
-            s.episodes,
-            100.0 * s.success_rate,
-            s.goto_successes,
-            s.goto_episodes,
-            s.mean_time_to_goal_s
-                .map_or("n/a".into(), |t| format!("{t:.2} s")),
-            s.episodes_with_collision,
-            s.refusals,
-            1000.0 * s.mean_latency_s
-        );
+        let _ = writeln!(out, "| {} |", row_cells(r).join(" | "));
     }
     out
 }
@@ -194,11 +250,20 @@ mod tests {
         assert_eq!(rows[0].summary.episodes, 6);
         assert!(rows[0].summary.success_rate >= rows[1].summary.success_rate);
         assert!(rows[0].summary.success_rate > 0.8, "{:?}", rows[0].summary);
-        let svg = sweep_svg(&rows);
-        assert_eq!(svg.matches("<circle").count(), 2);
+        let svg = sweep_svg(&rows).unwrap();
+        // One marker per row, and the legend's.
+        assert_eq!(svg.matches("<circle").count(), 2 + 1);
         let dir = tempfile::tempdir().unwrap();
         let md = sweep.write(dir.path(), &rows).unwrap();
-        assert!(dir.path().join("sim.json").is_file() && dir.path().join("sim.md").is_file());
+        for f in [
+            "sim.json",
+            "sim.md",
+            "sim.html",
+            "success_vs_latency.svg",
+            "success_vs_latency.png",
+        ] {
+            assert!(dir.path().join(f).is_file(), "{f}");
+        }
         assert_eq!(md.lines().filter(|l| l.starts_with("| expert")).count(), 2);
         assert!(md.contains("| 1000 ms |"));
     }

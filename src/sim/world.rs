@@ -49,12 +49,12 @@ impl Color {
     }
 
     /// sRGB for plots.
-    pub(crate) fn hex(self) -> &'static str {
+    pub(crate) fn plot_rgb(self) -> [u8; 3] {
         match self {
-            Color::Red => "#e0302a",
-            Color::Green => "#2fa83a",
-            Color::Blue => "#2a55e0",
-            Color::Yellow => "#f0c81e",
+            Color::Red => [0xe0, 0x30, 0x2a],
+            Color::Green => [0x2f, 0xa8, 0x3a],
+            Color::Blue => [0x2a, 0x55, 0xe0],
+            Color::Yellow => [0xf0, 0xc8, 0x1e],
         }
     }
 }

@@ -218,16 +218,69 @@ pub(crate) fn sample_index(seed: u64, k: usize, n: usize) -> usize {
     perm[k % n]
 }
 
-/// A small line plot of the loss per step.
-pub(crate) fn loss_svg(title: &str, losses: &[(u64, f64)]) -> String {
-    let points = losses.iter().map(|&(s, l)| (s as f64, l)).collect();
-    crate::plot::line_chart(
-        title,
-        "step",
-        "loss",
-        &[crate::plot::Series {
-            name: "train",
-            points,
-        }],
-    )
+/// What a run's page says about its last evaluation: the verdict sentence, and a table.
+pub(crate) struct RunPage<'a> {
+    pub(crate) title: &'a str,
+    /// What the loss is, for the axis ("action-token NLL").
+    pub(crate) loss: &'a str,
+    pub(crate) verdict: String,
+    pub(crate) head: &'a [&'a str],
+    pub(crate) rows: Vec<Vec<String>>,
+}
+
+/// `(step, value)` of every `metrics.jsonl` row with an eval field `key`.
+fn eval_points(metrics: &str, key: &str) -> Vec<(f64, f64)> {
+    metrics
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| Some((v["step"].as_u64()? as f64, v["eval"][key].as_f64()?)))
+        .collect()
+}
+
+/// The run's chart (`loss.svg` + `loss.png`: training loss per step, the eval loss, and the
+/// eval token accuracy on the right axis, from `metrics.jsonl`) and its page (`report.html`).
+pub(crate) fn write_run_report(out: &Path, losses: &[(u64, f64)], p: RunPage) -> Result<()> {
+    use crate::report::{chart, Axis, LineChart, Marker, Page, Series, Tone};
+    let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap_or_default();
+    let mut series = vec![
+        Series::line(
+            "training loss",
+            losses.iter().map(|&(s, l)| (s as f64, l)).collect(),
+        ),
+        Series::line("eval loss", eval_points(&metrics, "loss")).marker(Marker::Triangle),
+        Series::line(
+            "eval token accuracy",
+            eval_points(&metrics, "token_accuracy"),
+        )
+        .marker(Marker::Circle)
+        .on_secondary(),
+    ];
+    let baseline = eval_points(&metrics, "baseline_token_accuracy");
+    if !baseline.is_empty() {
+        series.push(
+            Series::line("constant-action token accuracy", baseline)
+                .marker(Marker::Square)
+                .on_secondary(),
+        );
+    }
+    let top = series
+        .iter()
+        .filter(|s| !s.secondary)
+        .flat_map(|s| s.points.iter().map(|p| p.1))
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, f64::max);
+    let svg = chart::line_chart(&LineChart {
+        title: format!("{}: loss and held-out token accuracy", p.title),
+        x: Axis::new("step").integer(),
+        y: Axis::new(format!("loss ({})", p.loss)).range(0.0, (top * 1.05).max(1e-3)),
+        y2: Some(Axis::new("token accuracy").range(0.0, 1.0)),
+        series,
+        hlines: Vec::new(),
+    })?;
+    crate::report::write_chart(out, "loss", &svg)?;
+    let mut page = Page::new(p.title);
+    page.verdict(Tone::Info, &p.verdict);
+    page.table(p.head, &p.rows);
+    page.chart(&svg, "Training loss at every step; eval loss and token accuracy on the held-out split at each evaluation.");
+    page.write(&out.join("report.html"))
 }

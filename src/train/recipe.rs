@@ -16,7 +16,7 @@ pub struct Recipe {
     pub base_model: String,
     /// Dataset folder (docs/dataset.md); must pass `litevla data check`.
     pub dataset: PathBuf,
-    /// Run folder: adapters, checkpoints, metrics.jsonl, loss.svg.
+    /// Run folder: adapters, checkpoints, metrics.jsonl, loss.svg/.png, report.html.
     pub output: PathBuf,
     pub seed: u64,
     #[serde(default)]

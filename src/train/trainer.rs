@@ -2,7 +2,8 @@
 //! then AdamW steps on the LoRA factors, with validation, metrics and resumable checkpoints.
 
 use super::checkpoint::{
-    clip, loss_svg, mix, sample_index, start_or_resume, step_bar, MetricsLog, TrainState,
+    clip, mix, sample_index, start_or_resume, step_bar, write_run_report, MetricsLog, RunPage,
+    TrainState,
 };
 use super::optim::AdamW;
 use super::recipe::Recipe;
@@ -59,6 +60,50 @@ pub struct Evaluation {
     /// MAE of the per-dimension median of the training actions (the best constant for MAE).
     pub baseline_mae: [f64; DIMS],
     pub refusals: u64,
+    /// Mean NLL per target token (action tokens and the end token), teacher-forced: the
+    /// training loss's definition on held-out frames (absent in records older than it).
+    #[serde(default)]
+    pub loss: f64,
+}
+
+/// The fine-tune page: the held-out result against the constant baseline.
+fn run_page(e: &Evaluation, steps: u64) -> RunPage<'static> {
+    let ratio = |d: usize| e.mae[d] / e.baseline_mae[d].max(1e-12);
+    RunPage {
+        title: "LoRA fine-tune",
+        loss: "target-token NLL",
+        verdict: format!(
+            "after {steps} steps on {} held-out frames: token accuracy {:.3} (constant action {:.3}); MAE linear_x {:.2}x and angular_z {:.2}x the constant baseline's",
+            e.frames,
+            e.token_accuracy,
+            e.baseline_token_accuracy,
+            ratio(0),
+            ratio(1)
+        ),
+        head: &["metric", "policy", "constant baseline", "policy / baseline"],
+        rows: vec![
+            vec![
+                "token accuracy".into(),
+                format!("{:.3}", e.token_accuracy),
+                format!("{:.3}", e.baseline_token_accuracy),
+                format!("{:.2}", e.token_accuracy / e.baseline_token_accuracy.max(1e-12)),
+            ],
+            vec![
+                "MAE linear_x (m/s)".into(),
+                format!("{:.4}", e.mae[0]),
+                format!("{:.4}", e.baseline_mae[0]),
+                format!("{:.2}", ratio(0)),
+            ],
+            vec![
+                "MAE angular_z (rad/s)".into(),
+                format!("{:.4}", e.mae[1]),
+                format!("{:.4}", e.baseline_mae[1]),
+                format!("{:.2}", ratio(1)),
+            ],
+            vec!["refusals".into(), e.refusals.to_string(), "0".into(), String::new()],
+            vec!["eval loss".into(), format!("{:.4}", e.loss), String::new(), String::new()],
+        ],
+    }
 }
 
 #[derive(Debug)]
@@ -216,10 +261,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
         None => run_eval()?,
     };
     adapter.save(&out.join("adapter"))?;
-    crate::fsutil::write_atomic(
-        &out.join("loss.svg"),
-        loss_svg("training loss (action-token NLL)", &state.losses).as_bytes(),
-    )?;
+    write_run_report(out, &state.losses, run_page(&eval, state.step))?;
     Ok(RunSummary {
         output: out.clone(),
         steps: state.step,
@@ -427,9 +469,12 @@ fn evaluate(
     let (mut hit, mut base_hit, mut count) = (0usize, 0usize, 0usize);
     let (mut mae, mut base_mae) = ([0.0f64; DIMS], [0.0f64; DIMS]);
     let mut refusals = 0;
+    let mut loss = 0.0f64;
     for ex in &val[..n] {
         let logits = target_logits(lm, ex, Mode::Infer, level)?;
         let want = &ex.ids[ex.n_prompt..];
+        let target = Tensor::new(want, logits.device())?;
+        loss += candle_nn::loss::cross_entropy(&logits, &target)?.to_scalar::<f32>()? as f64;
         // Teacher-forced, constrained as deployed decoding is: at each position the argmax
         // among the tokens the codec allows after the true prefix.
         let pred = (0..ex.n_target)
@@ -461,6 +506,7 @@ fn evaluate(
         mae: mae.map(|m| m / n as f64),
         baseline_mae: base_mae.map(|m| m / n as f64),
         refusals,
+        loss: loss / n as f64,
     })
 }
 

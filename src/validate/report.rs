@@ -1,17 +1,19 @@
-//! The validation report folder: `report.json` for machines, `report.md` and SVG plots for
-//! people, and copies of the worst frames.
+//! The validation report folder: `report.json` for machines, `report.md` for terminals,
+//! `report.html` for people (verdict, tables, charts, the worst frames with both policies'
+//! actions drawn on them), each chart as SVG + PNG, and the worst frames (as given and drawn).
 
-use super::{Drift, Report};
-use crate::action::DIMS;
-use crate::plot::{histogram, scatter, Series};
+use super::{Drift, Report, WorstFrame};
+use crate::action::{Action, DIMS};
 use crate::policy::Decision;
+use crate::report::arrows::{self, Arrow, Scale};
+use crate::report::{chart, write_chart, Axis, Card, Histogram, Page, Tone};
 use crate::{Error, Result};
 use std::fmt::Write;
 use std::path::Path;
 
 /// Writes the report into `dir` (created if needed); each file atomically. `decisions` are
-/// the reference's and the candidate's, for the scatter plots (empty when validation could
-/// not run).
+/// the reference's and the candidate's, for the heat maps (none when validation could not
+/// run).
 pub fn write_report(
     dir: &Path,
     report: &Report,
@@ -21,47 +23,250 @@ pub fn write_report(
     let json = serde_json::to_string_pretty(report).expect("report serializes");
     crate::fsutil::write_atomic(&dir.join("report.json"), json.as_bytes())?;
     crate::fsutil::write_atomic(&dir.join("report.md"), markdown(report).as_bytes())?;
-    if report.error.is_some() {
-        return Ok(());
+    let mut page = Page::new(format!(
+        "Action drift: {} vs {}",
+        report.candidate, report.reference
+    ));
+    if let Some(e) = &report.error {
+        page.verdict(
+            Tone::Fail,
+            format!("validation could not run (exit code 2): {e}"),
+        );
+        return page.write(&dir.join("report.html"));
     }
-    let series: Vec<(&str, Vec<u64>)> = report
-        .drift
-        .dims
-        .iter()
-        .map(|d| (d.name.as_str(), d.bin_histogram.clone()))
-        .collect();
-    let hist = histogram(
-        "reference vs candidate: distance in codec steps (last bar: 8 or more)",
-        "codec steps",
-        0.0,
-        1.0,
-        &series,
+    page.verdict(
+        if report.verdict.pass {
+            Tone::Pass
+        } else {
+            Tone::Fail
+        },
+        verdict_sentence(report),
     );
-    crate::fsutil::write_atomic(&dir.join("error_histogram.svg"), hist.as_bytes())?;
+    page.text(&format!(
+        "Data: {} ({} split, {} frames). Thresholds: disagreement <= {:.1} %, p99 error {}, extra refusals <= {:.1} %.",
+        report.data,
+        report.split,
+        report.frames,
+        100.0 * report.thresholds.max_disagreement,
+        report
+            .thresholds
+            .max_abs_error
+            .iter()
+            .map(|(k, v)| format!("{k} <= {v}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        100.0 * report.thresholds.max_extra_refusals
+    ));
+    page.section("Drift");
+    drift_html(&mut page, &report.drift);
+    if let (Some(c), Some(q)) = (&report.conversion, &report.quantization) {
+        page.section("Stage attribution");
+        page.text(
+            "Conversion and preprocessing (the F32 GGUF against the reference; should be zero):",
+        );
+        drift_html(&mut page, c);
+        page.text("Quantization (the candidate against the F32 GGUF):");
+        drift_html(&mut page, q);
+    }
+    page.section("Against the demonstrations");
+    let rows: Vec<Vec<String>> = report
+        .quality
+        .iter()
+        .map(|q| {
+            vec![
+                q.name.clone(),
+                format!("{:.3}", q.action_accuracy),
+                format!("{:.3}", q.token_accuracy),
+                format!("{:.4}", q.mae[0]),
+                format!("{:.4}", q.mae[1]),
+                q.refusals.to_string(),
+            ]
+        })
+        .collect();
+    page.table(
+        &[
+            "policy",
+            "action accuracy",
+            "token accuracy",
+            "MAE linear_x (m/s)",
+            "MAE angular_z (rad/s)",
+            "refusals",
+        ],
+        &rows,
+    );
+    page.section("Charts");
     if let Some((r, c)) = decisions {
-        for (d, name) in crate::action::Action::NAMES.iter().enumerate().take(DIMS) {
-            let points = r
+        for (d, (name, unit)) in Action::NAMES
+            .iter()
+            .zip(Action::UNITS)
+            .enumerate()
+            .take(DIMS)
+        {
+            let pairs: Vec<(f64, f64)> = r
                 .iter()
                 .zip(c)
                 .map(|(a, b)| (a.action.to_array()[d] as f64, b.action.to_array()[d] as f64))
                 .collect();
-            let svg = scatter(
-                &format!("{name}: reference vs candidate"),
-                &format!("reference {name}"),
-                &format!("candidate {name}"),
-                &[Series { name, points }],
+            let svg = chart::heatmap(
+                &format!("{name}: reference vs candidate, {} frames", pairs.len()),
+                &Axis::new(format!("reference {name} ({unit})")),
+                &Axis::new(format!("candidate {name} ({unit})")),
+                &pairs,
+            )?;
+            write_chart(dir, &format!("heatmap_{name}"), &svg)?;
+            page.chart(
+                &svg,
+                &format!("Frames by (reference, candidate) {name}: on the dashed diagonal both act alike; the count is in each cell."),
             );
-            crate::fsutil::write_atomic(&dir.join(format!("scatter_{name}.svg")), svg.as_bytes())?;
         }
     }
+    let hist = chart::histogram(&Histogram {
+        title: "reference vs candidate: distance in codec steps".into(),
+        x: Axis::new("codec steps apart (last bar: 8 or more)").integer(),
+        lo: -0.5,
+        width: 1.0,
+        series: report
+            .drift
+            .dims
+            .iter()
+            .map(|d| (d.name.clone(), d.bin_histogram.clone()))
+            .collect(),
+        marks: Vec::new(),
+    })?;
+    write_chart(dir, "error_histogram", &hist)?;
+    page.chart(&hist, "Frames by how many codec steps the candidate's action is from the reference's, per dimension.");
     if !report.worst.is_empty() {
         std::fs::create_dir_all(dir.join("worst")).map_err(|e| Error::io(dir, e))?;
+        page.section("Worst frames");
+        page.key(&[
+            (arrows::TRUTH, "demonstration"),
+            (arrows::REFERENCE, "reference"),
+            (arrows::CANDIDATE, "candidate"),
+        ]);
+        page.text("Seen from above the camera, forward is up: an arrow's length is the forward speed and its bend the turn rate (a turn in place is an arc around the robot, a stop a ring); the longest arrow on this page is the fastest command among these frames.");
+        page.cards(&worst_cards(dir, &report.worst)?);
+    } else {
+        page.section("Worst frames");
+        page.text("None to draw: every frame's candidate action is the reference's.");
     }
-    for w in &report.worst {
-        let bytes = std::fs::read(&w.image).map_err(|e| Error::io(&w.image, e))?;
-        crate::fsutil::write_atomic(&dir.join(&w.copy), &bytes)?;
+    page.write(&dir.join("report.html"))
+}
+
+/// Pass or fail and why, in one sentence.
+fn verdict_sentence(r: &Report) -> String {
+    if !r.verdict.failures.is_empty() {
+        return r.verdict.failures.join("; ");
     }
-    Ok(())
+    let p99 = r
+        .drift
+        .dims
+        .iter()
+        .map(|d| format!("p99 {} {:.4} {}", d.name, d.p99_abs, d.unit))
+        .collect::<Vec<_>>()
+        .join(", ");
+    format!(
+        "the candidate acts like the reference on {:.1} % of {} frames ({p99}), within every threshold",
+        100.0 * r.drift.token_agreement,
+        r.drift.frames
+    )
+}
+
+fn drift_html(page: &mut Page, d: &Drift) {
+    page.text(&format!(
+        "{} vs {}: {} frames, token agreement {:.2} %",
+        d.a,
+        d.b,
+        d.frames,
+        100.0 * d.token_agreement
+    ));
+    let rows: Vec<Vec<String>> = d
+        .dims
+        .iter()
+        .map(|dim| {
+            vec![
+                format!("{} ({})", dim.name, dim.unit),
+                format!("{:.4}", dim.mean_abs),
+                format!("{:.4}", dim.p99_abs),
+                format!("{:.4}", dim.max_abs),
+                format!("{:.2}", dim.mean_bins),
+                format!("{:.2}", dim.p99_bins),
+                format!("{:.2}", dim.max_bins),
+            ]
+        })
+        .collect();
+    page.table(
+        &[
+            "dimension",
+            "mean abs",
+            "p99 abs",
+            "max abs",
+            "mean steps",
+            "p99 steps",
+            "max steps",
+        ],
+        &rows,
+    );
+}
+
+/// Copies each worst frame into `worst/`, draws the three actions on it beside the copy, and
+/// returns the page's cards.
+fn worst_cards(dir: &Path, worst: &[WorstFrame]) -> Result<Vec<Card>> {
+    let scale = Scale::covering(
+        worst
+            .iter()
+            .flat_map(|w| [&w.truth, &w.reference, &w.candidate]),
+    );
+    let fmt = |a: &Action| format!("{:.3} m/s, {:.3} rad/s", a.linear_x, a.angular_z);
+    worst
+        .iter()
+        .map(|w| {
+            let bytes = std::fs::read(&w.image).map_err(|e| Error::io(&w.image, e))?;
+            crate::fsutil::write_atomic(&dir.join(&w.copy), &bytes)?;
+            let frame = image::load_from_memory(&bytes)
+                .map_err(|e| Error::Image {
+                    path: w.image.display().to_string(),
+                    msg: e.to_string(),
+                })?
+                .to_rgb8();
+            let drawn = arrows::draw_actions(
+                &frame,
+                &[
+                    Arrow {
+                        action: w.truth,
+                        color: arrows::TRUTH,
+                    },
+                    Arrow {
+                        action: w.reference,
+                        color: arrows::REFERENCE,
+                    },
+                    Arrow {
+                        action: w.candidate,
+                        color: arrows::CANDIDATE,
+                    },
+                ],
+                scale,
+                300,
+            )?;
+            let stem = Path::new(&w.copy).with_extension("");
+            crate::fsutil::write_atomic(
+                &dir.join(format!("{}-actions.png", stem.display())),
+                &drawn,
+            )?;
+            Ok(Card {
+                png: drawn,
+                alt: w.copy.clone(),
+                lines: vec![
+                    format!(
+                        "\u{201c}{}\u{201d}, {:.1} steps apart",
+                        w.instruction, w.distance_bins
+                    ),
+                    format!("demonstration: {}", fmt(&w.truth)),
+                    format!("reference: {}", fmt(&w.reference)),
+                    format!("candidate: {}", fmt(&w.candidate)),
+                ],
+            })
+        })
+        .collect()
 }
 
 fn drift_table(out: &mut String, d: &Drift) {
@@ -161,7 +366,7 @@ fn markdown(r: &Report) -> String {
         }
     }
     out.push_str(
-        "\nPlots: `error_histogram.svg`, `scatter_linear_x.svg`, `scatter_angular_z.svg`.\n",
+        "\nPlots (SVG and PNG): `error_histogram`, `heatmap_linear_x`, `heatmap_angular_z`; the page with all of it: `report.html`.\n",
     );
     out
 }

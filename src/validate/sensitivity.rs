@@ -17,6 +17,7 @@ use crate::data::Split;
 use crate::export::quantize::{bits_per_weight, quantize, type_name, TensorOverride};
 use crate::export::{quantizable, tensor_types};
 use crate::policy::{Decision, Policy};
+use crate::report::{chart, write_chart, Axis, Bars, LineChart, Marker, Page, Series, Tone};
 use crate::runtime::{EngineOptions, PolicySpec};
 use crate::{Error, Result};
 use candle_core::quantized::GgmlDType;
@@ -512,6 +513,7 @@ pub fn write_sensitivity(dir: &Path, s: &Sensitivity) -> Result<()> {
     let json = serde_json::to_string_pretty(s).expect("report serializes");
     crate::fsutil::write_atomic(&dir.join("sensitivity.json"), json.as_bytes())?;
     crate::fsutil::write_atomic(&dir.join("sensitivity.md"), markdown(s, dir).as_bytes())?;
+    page(s, dir)?.write(&dir.join("sensitivity.html"))?;
     if let Some(r) = &s.recommended {
         let mut text = format!(
             "# litevla validate --sensitivity: {} at the gate's thresholds ({} frames)\n# reproduce: {}\n",
@@ -526,6 +528,141 @@ pub fn write_sensitivity(dir: &Path, s: &Sensitivity) -> Result<()> {
         crate::fsutil::write_atomic(&dir.join("overrides.txt"), text.as_bytes())?;
     }
     Ok(())
+}
+
+/// The HTML page: the recommendation first, the most sensitive tensors as bars, every file
+/// judged as size against disagreement; both charts also as SVG + PNG in `dir`.
+fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
+    let mut page = Page::new(format!("Quantization sensitivity of {}", s.f32_text));
+    match &s.recommended {
+        Some(r) => page.verdict(
+            Tone::Pass,
+            format!(
+                "{} passes the gate at {:.2} MiB with {} override(s) in overrides.txt ({:.1} % of {} frames act differently)",
+                r.name,
+                mib(r.bytes()),
+                r.overrides.len(),
+                100.0 * r.moved.disagreement,
+                s.frames
+            ),
+        ),
+        None => page.verdict(
+            Tone::Fail,
+            "no candidate passed the thresholds, not even every tensor promoted to f16",
+        ),
+    };
+    page.text(&format!(
+        "Reference {}; data {} ({} split, {} frames).",
+        s.reference, s.data, s.split, s.frames
+    ));
+    if s.recommended.is_some() {
+        page.code(&reproduce_command(s, dir));
+    }
+    const TOP: usize = 25;
+    let top: Vec<&Group> = s.groups.iter().take(TOP).collect();
+    let gate_pct = 100.0 * s.thresholds.max_disagreement;
+    let gate = (format!("gate {gate_pct:.1} %"), gate_pct);
+    let bars = chart::bars(&Bars {
+        title: format!(
+            "the {} most sensitive tensors, each alone at its {} type",
+            top.len(),
+            s.group_type
+        ),
+        x: Axis::new("frames acting differently from the reference (%)"),
+        labels: top.iter().map(|g| g.group.clone()).collect(),
+        values: top.iter().map(|g| 100.0 * g.moved.disagreement).collect(),
+        threshold: Some(gate.clone()),
+    })?;
+    write_chart(dir, "sensitivity_groups", &bars)?;
+    page.section("Tensors, most sensitive first");
+    page.chart(&bars, "Each tensor quantized alone, everything else F32.");
+    let candidates: Vec<&Candidate> = s.files.iter().chain(&s.search).collect();
+    let point = |c: &&Candidate| (mib(c.bytes()), 100.0 * c.moved.disagreement);
+    let sizes = chart::line_chart(&LineChart {
+        title: "size against drift, every file judged".into(),
+        x: Axis::new("text + mmproj (MiB)"),
+        y: Axis::new("frames acting differently (%)"),
+        y2: None,
+        series: vec![
+            Series::points(
+                "stock files",
+                s.files.iter().map(|c| point(&c)).collect(),
+                Marker::Circle,
+            ),
+            Series::points(
+                "promotion search",
+                s.search.iter().map(|c| point(&c)).collect(),
+                Marker::Triangle,
+            ),
+            Series::points(
+                "recommended",
+                s.recommended.iter().map(|c| point(&c)).collect(),
+                Marker::Square,
+            ),
+        ],
+        hlines: vec![gate],
+    })?;
+    write_chart(dir, "sensitivity_sizes", &sizes)?;
+    page.section("Files");
+    page.chart(&sizes, "Smaller is to the left, closer to the reference is lower; below the dashed line passes on disagreement.");
+    let rows: Vec<Vec<String>> = candidates
+        .iter()
+        .map(|c| {
+            vec![
+                c.name.clone(),
+                format!("{:.2}", mib(c.bytes())),
+                format!("{:.1} %", 100.0 * c.moved.disagreement),
+                format!("{:.4}", c.moved.p99_abs[0]),
+                format!("{:.4}", c.moved.p99_abs[1]),
+                c.overrides.len().to_string(),
+                if c.pass {
+                    "PASS".into()
+                } else {
+                    format!("FAIL: {}", c.failures.join("; "))
+                },
+            ]
+        })
+        .collect();
+    page.table(
+        &[
+            "file",
+            "total MiB",
+            "disagreement",
+            "p99 linear_x (m/s)",
+            "p99 angular_z (rad/s)",
+            "overrides",
+            "gate",
+        ],
+        &rows,
+    );
+    let rows: Vec<Vec<String>> = s
+        .groups
+        .iter()
+        .enumerate()
+        .map(|(i, g)| {
+            vec![
+                (i + 1).to_string(),
+                g.group.clone(),
+                g.ggml_type.clone(),
+                g.bytes_saved.to_string(),
+                format!("{:.1} %", 100.0 * g.moved.disagreement),
+                format!("{:.3}", g.moved.mean_bins),
+            ]
+        })
+        .collect();
+    page.section("Every tensor");
+    page.table(
+        &[
+            "rank",
+            "group",
+            "type",
+            "bytes saved",
+            "disagreement",
+            "mean steps",
+        ],
+        &rows,
+    );
+    Ok(page)
 }
 
 fn mib(b: u64) -> f64 {

@@ -1,6 +1,7 @@
 //! Helpers shared by the integration tests (datasets here, models in [`model`]).
 #![allow(dead_code)] // each test crate uses a different subset
 
+pub mod browser;
 pub mod model;
 pub mod real_text;
 
