@@ -240,6 +240,16 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         .count();
     assert!(drawn > 0);
     assert_eq!(html.matches("<div class=\"card\"><img").count(), drawn);
+    // The only page of the run with images: each must decode in the browser.
+    if let Some(browser) = common::browser::chromium_or_skip() {
+        let page = report.join("report.html");
+        let images =
+            common::browser::render_and_check(&browser, &page, &report.join("report.png"), 3600);
+        assert_eq!(
+            images, drawn,
+            "every drawn worst frame is an image on the page"
+        );
+    }
 
     // 2. A wrong action contract (another clamp margin): refused before any frame, exit 2.
     let mut wrong = json(&merged.join("action_contract.json"));

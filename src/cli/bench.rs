@@ -154,12 +154,7 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
     }
     let title = format!("{} end-to-end latency", a.policy.model);
     if let Some(p) = &a.plot {
-        let svg = histogram_svg(&report.runs_ms, &title)?;
-        crate::fsutil::write_atomic(p, svg.as_bytes())?;
-        crate::fsutil::write_atomic(
-            &p.with_extension("png"),
-            &crate::report::png::svg_to_png(&svg)?,
-        )?;
+        crate::report::write_chart(p, &histogram_svg(&report.runs_ms, &title)?)?;
     }
     if let Some(p) = &a.html {
         crate::runtime::bench::page(&title, &report.runs_ms, Some(&report.table()))?.write(p)?;

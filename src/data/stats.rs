@@ -139,7 +139,7 @@ impl ActionStats {
         let json = serde_json::to_string_pretty(self).expect("stats serialize");
         crate::fsutil::write_atomic(&root.join(STATS_FILE), json.as_bytes())?;
         for (stem, svg) in self.charts()? {
-            crate::report::write_chart(root, &stem, &svg)?;
+            crate::report::write_chart(&root.join(format!("{stem}.svg")), &svg)?;
         }
         Ok(())
     }

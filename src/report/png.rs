@@ -51,10 +51,10 @@ pub fn svg_to_png(svg: &str) -> Result<Vec<u8>> {
         .map_err(|e| Error::Invalid(format!("encoding a chart as PNG: {e}")))
 }
 
-/// Writes `<stem>.svg` and `<stem>.png` into `dir`, each atomically.
-pub fn write_chart(dir: &Path, stem: &str, svg: &str) -> Result<()> {
-    crate::fsutil::write_atomic(&dir.join(format!("{stem}.svg")), svg.as_bytes())?;
-    crate::fsutil::write_atomic(&dir.join(format!("{stem}.png")), &svg_to_png(svg)?)
+/// Writes the chart to `svg_path` and its PNG twin beside it (same stem), each atomically.
+pub fn write_chart(svg_path: &Path, svg: &str) -> Result<()> {
+    crate::fsutil::write_atomic(svg_path, svg.as_bytes())?;
+    crate::fsutil::write_atomic(&svg_path.with_extension("png"), &svg_to_png(svg)?)
 }
 
 #[cfg(test)]

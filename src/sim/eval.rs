@@ -95,26 +95,14 @@ impl Sweep<'_> {
         crate::fsutil::write_atomic(&dir.join("sim.json"), json.as_bytes())?;
         crate::fsutil::write_atomic(&dir.join("sim.md"), md.as_bytes())?;
         let svg = sweep_svg(rows)?;
-        crate::report::write_chart(dir, "success_vs_latency", &svg)?;
+        crate::report::write_chart(&dir.join("success_vs_latency.svg"), &svg)?;
         let mut page = Page::new("Closed loop in the synthetic world");
         page.verdict(Tone::Info, verdict_sentence(rows));
         page.text(&format!(
             "{} episodes (seed {}), each policy on the same worlds at each latency; the decision is applied that long after its frame was taken.",
             self.episodes, self.seed
         ));
-        page.table(
-            &[
-                "policy",
-                "latency",
-                "success",
-                "go-to success",
-                "mean time to goal",
-                "episodes with collision",
-                "refusals",
-                "mean latency",
-            ],
-            &rows.iter().map(row_cells).collect::<Vec<_>>(),
-        );
+        page.table(&TABLE_HEAD, &rows.iter().map(row_cells).collect::<Vec<_>>());
         if rows.iter().any(|r| r.latency_ms.is_some()) {
             page.chart(
                 &svg,
@@ -126,15 +114,36 @@ impl Sweep<'_> {
     }
 }
 
-/// Each policy's success at its lowest latency, in one sentence.
-fn verdict_sentence(rows: &[SweepRow]) -> String {
-    let mut seen: Vec<&str> = Vec::new();
-    let mut parts = Vec::new();
+/// The policies in the rows, each once, in their first row's order.
+fn policies(rows: &[SweepRow]) -> Vec<&str> {
+    let mut names: Vec<&str> = Vec::new();
     for r in rows {
-        if seen.contains(&r.policy.as_str()) {
-            continue;
+        if !names.contains(&r.policy.as_str()) {
+            names.push(&r.policy);
         }
-        seen.push(&r.policy);
+    }
+    names
+}
+
+const TABLE_HEAD: [&str; 8] = [
+    "policy",
+    "latency",
+    "success",
+    "go-to success",
+    "mean time to goal",
+    "episodes with collision",
+    "refusals",
+    "mean latency",
+];
+
+/// Each policy's success in its first row (its lowest latency), in one sentence.
+fn verdict_sentence(rows: &[SweepRow]) -> String {
+    let mut parts = Vec::new();
+    for name in policies(rows) {
+        let r = rows
+            .iter()
+            .find(|r| r.policy == name)
+            .expect("a row per policy");
         let s = &r.summary;
         parts.push(format!(
             "{} {}/{} ({}/{} go-to) at {}",
@@ -180,16 +189,10 @@ pub fn latency_of(ms: Option<u64>) -> Latency {
 /// Success rate against injected latency, one line and marker shape per policy (measured rows
 /// are left out: they have no fixed x).
 pub fn sweep_svg(rows: &[SweepRow]) -> Result<String> {
-    let mut names: Vec<&str> = Vec::new();
-    for r in rows {
-        if !names.contains(&r.policy.as_str()) {
-            names.push(&r.policy);
-        }
-    }
-    let series = names
-        .iter()
+    let series = policies(rows)
+        .into_iter()
         .enumerate()
-        .map(|(i, &name)| {
+        .map(|(i, name)| {
             let points = rows
                 .iter()
                 .filter(|r| r.policy == name)
@@ -214,9 +217,9 @@ pub fn sweep_svg(rows: &[SweepRow]) -> Result<String> {
 /// The results as a Markdown table.
 pub fn markdown(rows: &[SweepRow], episodes: u64, seed: u64) -> String {
     let mut out = format!(
-        "Closed loop, {episodes} episodes (seed {seed}), each policy on the same worlds.\n\n\
-         | policy | latency | success | go-to success | mean time to goal | episodes with collision | refusals | mean latency |\n\
-         |---|---|---|---|---|---|---|---|\n"
+        "Closed loop, {episodes} episodes (seed {seed}), each policy on the same worlds.\n\n| {} |\n|{}\n",
+        TABLE_HEAD.join(" | "),
+        "---|".repeat(TABLE_HEAD.len())
     );
     for r in rows {
         let _ = writeln!(out, "| {} |", row_cells(r).join(" | "));

@@ -121,12 +121,7 @@ pub fn write_trajectory_svg(
     cfg: &SimConfig,
     result: &RunResult,
 ) -> Result<()> {
-    let svg = trajectory_svg(spec, cfg, result)?;
-    crate::fsutil::write_atomic(path, svg.as_bytes())?;
-    crate::fsutil::write_atomic(
-        &path.with_extension("png"),
-        &crate::report::png::svg_to_png(&svg)?,
-    )
+    crate::report::write_chart(path, &trajectory_svg(spec, cfg, result)?)
 }
 
 /// The object's footprint grown by `grow` metres, as a polygon in room metres: a circle for a

@@ -277,7 +277,7 @@ pub(crate) fn write_run_report(out: &Path, losses: &[(u64, f64)], p: RunPage) ->
         series,
         hlines: Vec::new(),
     })?;
-    crate::report::write_chart(out, "loss", &svg)?;
+    crate::report::write_chart(&out.join("loss.svg"), &svg)?;
     let mut page = Page::new(p.title);
     page.verdict(Tone::Info, &p.verdict);
     page.table(p.head, &p.rows);

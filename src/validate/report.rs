@@ -113,7 +113,7 @@ pub fn write_report(
                 &Axis::new(format!("candidate {name} ({unit})")),
                 &pairs,
             )?;
-            write_chart(dir, &format!("heatmap_{name}"), &svg)?;
+            write_chart(&dir.join(format!("heatmap_{name}.svg")), &svg)?;
             page.chart(
                 &svg,
                 &format!("Frames by (reference, candidate) {name}: on the dashed diagonal both act alike; the count is in each cell."),
@@ -133,7 +133,7 @@ pub fn write_report(
             .collect(),
         marks: Vec::new(),
     })?;
-    write_chart(dir, "error_histogram", &hist)?;
+    write_chart(&dir.join("error_histogram.svg"), &hist)?;
     page.chart(&hist, "Frames by how many codec steps the candidate's action is from the reference's, per dimension.");
     if !report.worst.is_empty() {
         std::fs::create_dir_all(dir.join("worst")).map_err(|e| Error::io(dir, e))?;

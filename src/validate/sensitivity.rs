@@ -573,7 +573,7 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
         values: top.iter().map(|g| 100.0 * g.moved.disagreement).collect(),
         threshold: Some(gate.clone()),
     })?;
-    write_chart(dir, "sensitivity_groups", &bars)?;
+    write_chart(&dir.join("sensitivity_groups.svg"), &bars)?;
     page.section("Tensors, most sensitive first");
     page.chart(&bars, "Each tensor quantized alone, everything else F32.");
     let candidates: Vec<&Candidate> = s.files.iter().chain(&s.search).collect();
@@ -602,7 +602,7 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
         ],
         hlines: vec![gate],
     })?;
-    write_chart(dir, "sensitivity_sizes", &sizes)?;
+    write_chart(&dir.join("sensitivity_sizes.svg"), &sizes)?;
     page.section("Files");
     page.chart(&sizes, "Smaller is to the left, closer to the reference is lower; below the dashed line passes on disagreement.");
     let rows: Vec<Vec<String>> = candidates
