@@ -72,15 +72,30 @@ fn args_of(sets: Vec<String>) -> Vec<String> {
 
 #[test]
 fn resume_after_kill_reaches_the_uninterrupted_loss_at_the_same_step() {
+    resumes_to_the_same_loss(&["train.max_steps=8", "train.checkpoint_every=2"]);
+}
+
+/// A pool of 3 scenes over 8 frames, the tower frozen for 6 steps: the resumed run rebuilds
+/// the cached tower outputs, reuses the scenes in the same order, then trains the tower.
+#[test]
+fn a_pooled_run_with_cached_towers_resumes_to_the_same_loss() {
+    resumes_to_the_same_loss(&[
+        "train.max_steps=8",
+        "train.checkpoint_every=2",
+        "train.scene_pool=3",
+        "train.frozen_tower_steps=6",
+    ]);
+}
+
+fn resumes_to_the_same_loss(extra: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let base = scaffold(tmp.path());
-    let extra = ["train.max_steps=8", "train.checkpoint_every=2"];
     let whole = tmp.path().join("whole");
-    let s = pretrain(&recipe(&base, &whole, &extra), false, false).unwrap();
+    let s = pretrain(&recipe(&base, &whole, extra), false, false).unwrap();
     assert_eq!(s.steps, 8);
 
     let killed = tmp.path().join("killed");
-    let args = args_of(sets(&base, &killed, &extra));
+    let args = args_of(sets(&base, &killed, extra));
     let ck = killed.join("checkpoint-000002");
     assert!(
         common::kill_when(&args, &killed, |_| ck.exists()),

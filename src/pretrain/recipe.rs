@@ -61,6 +61,11 @@ pub struct PretrainTrain {
     /// first learns to read the image; then every weight trains. Default 0.
     #[serde(default)]
     pub frozen_tower_steps: u64,
+    /// Distinct training scenes, each reused once per epoch in a seeded order (questions drawn
+    /// anew each time); while the tower is frozen, each one's tower output is computed once and
+    /// kept (256 KiB a scene on the tiny preset). 0: a fresh scene for every frame. Default 0.
+    #[serde(default)]
+    pub scene_pool: u64,
 }
 
 impl PretrainRecipe {
@@ -95,6 +100,13 @@ impl PretrainRecipe {
                         would move the frozen tower)"
                     .into(),
             );
+        }
+        let drawn = t.max_steps.saturating_mul(t.batch_size as u64);
+        if t.scene_pool > drawn {
+            return Err(format!(
+                "train.scene_pool ({}) exceeds the frames the run draws (max_steps x batch_size = {drawn})",
+                t.scene_pool
+            ));
         }
         self.optimizer.check()?;
         self.schedule.check()?;
@@ -134,6 +146,11 @@ mod tests {
         let e = PretrainRecipe::parse(TINY, "t", &decayed)
             .unwrap_err()
             .to_string();
+        let pool = ["train.max_steps=3".into(), "train.scene_pool=100".into()];
+        let p = PretrainRecipe::parse(TINY, "t", &pool)
+            .unwrap_err()
+            .to_string();
+        assert!(p.contains("scene_pool") && p.contains("= 24"), "{p}");
         assert!(
             e.contains("frozen_tower_steps") && e.contains("weight_decay"),
             "{e}"

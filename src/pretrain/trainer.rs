@@ -3,6 +3,7 @@
 //! schedule, clipping, checkpoints, metrics and resume (`crate::train::checkpoint`).
 
 use super::recipe::PretrainRecipe;
+use crate::model::image::TileGrid;
 use crate::model::smolvlm::{fill_slots, unique_tiles};
 use crate::model::{LoadedModel, Mode};
 use crate::sim::qa::{parse_bearing, Qa, QuestionKind, Scene};
@@ -12,9 +13,10 @@ use crate::train::checkpoint::{
     MetricsLog, RunPage,
 };
 use crate::train::optim::AdamW;
-use crate::train::trainer::supervised_logits;
+use crate::train::trainer::{supervised_logits, token_nll, Supervised};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor, Var};
+use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -107,7 +109,11 @@ pub struct PretrainSummary {
 pub struct RunRecord {
     pub base_model: String,
     pub scene_seed: u64,
+    /// Distinct training scenes (the pool, when `train.scene_pool` is set).
     pub scenes: u64,
+    /// Frames trained on: steps x batch size.
+    #[serde(default)]
+    pub frames: u64,
     pub eval_seed: u64,
     pub eval_scenes: usize,
     pub steps: u64,
@@ -115,17 +121,48 @@ pub struct RunRecord {
     pub eval: QaEvaluation,
 }
 
-/// One frame ready for the model: its unique tiles and every question as prompt + answer ids.
-struct Frame {
+/// A rendered scene ready for the vision path: its unique tiles, the image slots of its
+/// prompt, and the prompt's image block.
+struct View {
     tiles: Tensor,
     slots: usize,
-    items: Vec<Item>,
+    grid: TileGrid,
 }
 
+/// A question of a frame as prompt + answer ids.
 struct Item {
     ids: Vec<u32>,
     n_prompt: usize,
     qa: Qa,
+}
+
+/// One held-out frame: its view and every question.
+struct Frame {
+    view: View,
+    items: Vec<Item>,
+}
+
+/// Which scene of the pool the run's k-th frame shows: each epoch of the pool in its own
+/// seeded order (a function of k, so a resumed run sees the same frames).
+struct PoolOrder {
+    seed: u64,
+    pool: u64,
+    epoch: Option<(u64, Vec<u64>)>,
+}
+
+impl PoolOrder {
+    fn scene(&mut self, k: u64) -> usize {
+        if self.pool == 0 {
+            return k as usize;
+        }
+        let epoch = k / self.pool;
+        if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let mut order: Vec<u64> = (0..self.pool).collect();
+            order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(self.seed, epoch)));
+            self.epoch = Some((epoch, order));
+        }
+        self.epoch.as_ref().expect("set").1[(k % self.pool) as usize] as usize
+    }
 }
 
 /// Runs `recipe`; with `resume`, continues from the newest checkpoint in its output folder.
@@ -137,7 +174,10 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
     }
     let cfg = &recipe.world;
     let t = &recipe.train;
-    let n_scenes = t.max_steps * t.batch_size as u64;
+    let n_scenes = match t.scene_pool {
+        0 => t.max_steps * t.batch_size as u64,
+        pool => pool,
+    };
     // Every scene of the run is drawn before any compute (layouts only, no rendering), so a
     // world that cannot place its objects fails here, naming the seed.
     let scene_of = |master: u64, k: u64| {
@@ -165,8 +205,19 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
     let eval_frames: Vec<Frame> = eval_scenes
         .iter()
         .enumerate()
-        .map(|(k, s)| prepare(&lm, s, cfg, questions(s, k as u64)))
+        .map(|(k, s)| {
+            let view = render(&lm, s, cfg)?;
+            let items = tokenize(&lm, &view.grid, questions(s, k as u64))?;
+            Ok(Frame { view, items })
+        })
         .collect::<Result<_>>()?;
+    let mut order = PoolOrder {
+        seed: recipe.seed,
+        pool: t.scene_pool,
+        epoch: None,
+    };
+    // Pooled scenes' tower outputs while the tower is frozen (it does not change meanwhile).
+    let mut towers: BTreeMap<usize, (Tensor, usize, TileGrid)> = BTreeMap::new();
 
     let mut opt = AdamW::new(&plain)?;
     let mut state = start_or_resume(out, resume, recipe.seed, &mut opt, |ck| {
@@ -182,22 +233,48 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
     while state.step < total {
         let step = state.step;
         let lr = recipe.schedule.lr_at(recipe.optimizer.lr, step, total);
-        // Scene k belongs to step k / batch_size: a resumed run sees the same frames.
+        // Frame k belongs to step k / batch_size: a resumed run sees the same frames.
         let first = step * t.batch_size as u64;
-        let mut sum: Option<Tensor> = None;
-        let mut count = 0usize;
+        let frozen_tower = step < t.frozen_tower_steps;
+        let mut frames = Vec::with_capacity(t.batch_size);
         for k in first..first + t.batch_size as u64 {
-            let scene = &train_scenes[k as usize];
-            let frame = prepare(&lm, scene, cfg, questions(scene, k))?;
-            let frozen_tower = step < t.frozen_tower_steps;
-            let (nll, n) = frame_nll(&lm, &frame, Mode::Train, frozen_tower)?;
-            count += n;
-            sum = Some(match sum {
-                Some(s) => (s + nll)?,
-                None => nll,
-            });
+            let idx = order.scene(k);
+            let scene = &train_scenes[idx];
+            let (per_tile, slots, grid) = if frozen_tower {
+                let fresh = |lm: &LoadedModel| -> Result<_> {
+                    let v = render(lm, scene, cfg)?;
+                    let tower = lm.model.vision.forward(&v.tiles, Mode::Infer)?.detach();
+                    Ok((tower, v.slots, v.grid))
+                };
+                let (tower, slots, grid) = if t.scene_pool > 0 {
+                    match towers.get(&idx) {
+                        Some(hit) => hit.clone(),
+                        None => {
+                            let got = fresh(&lm)?;
+                            towers.insert(idx, got.clone());
+                            got
+                        }
+                    }
+                } else {
+                    fresh(&lm)?
+                };
+                (lm.model.connector.forward(&tower)?, slots, grid)
+            } else {
+                let v = render(&lm, scene, cfg)?;
+                (
+                    lm.model.image_features(&v.tiles, Mode::Train)?,
+                    v.slots,
+                    v.grid,
+                )
+            };
+            let items = tokenize(&lm, &grid, questions(scene, k))?;
+            frames.push((fill_slots(per_tile, slots)?, items));
         }
-        let loss = (sum.expect("batch_size >= 1") / count as f64)?;
+        if !frozen_tower {
+            towers.clear();
+        }
+        let (logits, targets) = answer_logits(&lm, &frames, Mode::Train)?;
+        let loss = (token_nll(&logits, &targets)?.sum_all()? / targets.len() as f64)?;
         last_loss = loss.to_scalar::<f32>()? as f64;
         let grads = loss.backward()?;
         let mut g: Vec<Tensor> = plain
@@ -254,6 +331,7 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
         base_model: recipe.base_model.clone(),
         scene_seed: recipe.scene_seed,
         scenes: n_scenes,
+        frames: state.step * t.batch_size as u64,
         eval_seed: recipe.eval_seed,
         eval_scenes: recipe.qa.eval_scenes,
         steps: state.step,
@@ -299,17 +377,23 @@ fn load_weights(path: &Path, vars: &[(String, Var)]) -> Result<()> {
     Ok(())
 }
 
-/// Renders the scene and tokenizes each question as a chat turn and its answer (with a
-/// leading space, as SmolVLM answers, then `<end_of_utterance>`).
-fn prepare(lm: &LoadedModel, scene: &Scene, cfg: &SimConfig, qas: Vec<Qa>) -> Result<Frame> {
+/// Renders the scene for the vision path.
+fn render(lm: &LoadedModel, scene: &Scene, cfg: &SimConfig) -> Result<View> {
     let pixels = lm.processor.pixels(&scene.render(cfg))?;
-    let tiles = unique_tiles(&pixels)?;
-    let slots = pixels.tensor.dim(0)?;
+    Ok(View {
+        tiles: unique_tiles(&pixels)?,
+        slots: pixels.tensor.dim(0)?,
+        grid: pixels.grid,
+    })
+}
+
+/// Tokenizes each question as a chat turn and its answer (with a leading space, as SmolVLM
+/// answers, then `<end_of_utterance>`).
+fn tokenize(lm: &LoadedModel, grid: &TileGrid, qas: Vec<Qa>) -> Result<Vec<Item>> {
     let tok = lm.processor.tokenizer();
-    let items = qas
-        .into_iter()
+    qas.into_iter()
         .map(|qa| {
-            let prompt = lm.processor.prompt(&qa.question, &pixels.grid)?;
+            let prompt = lm.processor.prompt(&qa.question, grid)?;
             let mut ids = lm.processor.tokenize(&prompt)?;
             let n_prompt = ids.len();
             let answer = tok
@@ -319,43 +403,31 @@ fn prepare(lm: &LoadedModel, scene: &Scene, cfg: &SimConfig, qas: Vec<Qa>) -> Re
             ids.push(lm.processor.end_of_utterance());
             Ok(Item { ids, n_prompt, qa })
         })
-        .collect::<Result<_>>()?;
-    Ok(Frame {
-        tiles,
-        slots,
-        items,
-    })
+        .collect()
 }
 
-/// Summed answer-token NLL over the frame's questions, and how many tokens it sums.
-fn frame_nll(
+/// Logits at every answer position of every question of the frames (per-slot features and
+/// items), in one batched pass, and the answer tokens.
+fn answer_logits<I: AsRef<[Item]>>(
     lm: &LoadedModel,
-    f: &Frame,
+    frames: &[(Tensor, I)],
     mode: Mode,
-    frozen_tower: bool,
-) -> Result<(Tensor, usize)> {
-    let per_tile = if frozen_tower {
-        let tower = lm.model.vision.forward(&f.tiles, Mode::Infer)?.detach();
-        lm.model.connector.forward(&tower)?
-    } else {
-        lm.model.image_features(&f.tiles, mode)?
-    };
-    let features = fill_slots(per_tile, f.slots)?;
-    let mut sum: Option<Tensor> = None;
-    let mut count = 0;
-    for it in &f.items {
-        let logits = supervised_logits(&lm.model, &it.ids, it.n_prompt, &features, mode)?;
-        let target = Tensor::new(&it.ids[it.n_prompt..], logits.device())?;
-        let n = target.dim(0)?;
-        let nll = (candle_nn::loss::cross_entropy(&logits, &target)? * n as f64)?;
-        count += n;
-        sum = Some(match sum {
-            Some(s) => (s + nll)?,
-            None => nll,
-        });
-    }
-    Ok((sum.expect("questions_per_frame >= 1"), count))
+) -> Result<(Tensor, Vec<u32>)> {
+    let seqs: Vec<Supervised> = frames
+        .iter()
+        .flat_map(|(f, items)| {
+            items.as_ref().iter().map(move |it| Supervised {
+                ids: &it.ids,
+                n_prompt: it.n_prompt,
+                features: f,
+            })
+        })
+        .collect();
+    supervised_logits(&lm.model, &seqs, mode)
 }
+
+/// Held-out frames per batched pass.
+const EVAL_CHUNK: usize = 16;
 
 fn evaluate(lm: &LoadedModel, frames: &[Frame]) -> Result<QaEvaluation> {
     let (mut nll, mut tokens, mut hits) = (0.0f64, 0usize, 0usize);
@@ -364,17 +436,27 @@ fn evaluate(lm: &LoadedModel, frames: &[Frame]) -> Result<QaEvaluation> {
         (0.0f64, 0.0f64, 0usize, 0usize);
     let tok = lm.processor.tokenizer();
     let mut questions = 0;
-    for f in frames {
-        let features = fill_slots(lm.model.image_features(&f.tiles, Mode::Infer)?, f.slots)?;
-        for it in &f.items {
+    for chunk in frames.chunks(EVAL_CHUNK) {
+        let paired = chunk
+            .iter()
+            .map(|f| {
+                let per_tile = lm.model.image_features(&f.view.tiles, Mode::Infer)?;
+                Ok((fill_slots(per_tile, f.view.slots)?, f.items.as_slice()))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let (all, targets) = answer_logits(lm, &paired, Mode::Infer)?;
+        let nll_rows = token_nll(&all, &targets)?.to_vec1::<f32>()?;
+        let pred_all = all.argmax(candle_core::D::Minus1)?.to_vec1::<u32>()?;
+        let mut row = 0;
+        for it in chunk.iter().flat_map(|f| &f.items) {
             questions += 1;
-            let logits =
-                supervised_logits(&lm.model, &it.ids, it.n_prompt, &features, Mode::Infer)?;
             let want = &it.ids[it.n_prompt..];
-            let target = Tensor::new(want, logits.device())?;
-            nll += candle_nn::loss::cross_entropy(&logits, &target)?.to_scalar::<f32>()? as f64
-                * want.len() as f64;
-            let pred = logits.argmax(candle_core::D::Minus1)?.to_vec1::<u32>()?;
+            let pred = &pred_all[row..row + want.len()];
+            nll += nll_rows[row..row + want.len()]
+                .iter()
+                .map(|&x| x as f64)
+                .sum::<f64>();
+            row += want.len();
             let right = pred.iter().zip(want).filter(|(p, w)| p == w).count();
             hits += right;
             tokens += want.len();
@@ -407,4 +489,38 @@ fn evaluate(lm: &LoadedModel, frames: &[Frame]) -> Result<QaEvaluation> {
         bearing_baseline_mae_deg: per(baseline_err),
         bearing_unreadable: unreadable,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PoolOrder;
+    use std::collections::BTreeSet;
+
+    #[test]
+    fn each_epoch_shows_every_pooled_scene_once_in_its_own_order() {
+        let mut order = PoolOrder {
+            seed: 7,
+            pool: 5,
+            epoch: None,
+        };
+        let epochs: Vec<Vec<usize>> = (0..3)
+            .map(|e| (e * 5..e * 5 + 5).map(|k| order.scene(k)).collect())
+            .collect();
+        for e in &epochs {
+            assert_eq!(e.iter().copied().collect::<BTreeSet<_>>().len(), 5, "{e:?}");
+            assert!(e.iter().all(|&s| s < 5));
+        }
+        assert!(
+            epochs[0] != epochs[1] || epochs[1] != epochs[2],
+            "{epochs:?}"
+        );
+        // A function of k: asked again out of order (as after a resume), the same scene.
+        assert_eq!(order.scene(3), epochs[0][3]);
+        let mut fresh = PoolOrder {
+            seed: 7,
+            pool: 0,
+            epoch: None,
+        };
+        assert_eq!(fresh.scene(12), 12);
+    }
 }

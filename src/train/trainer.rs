@@ -347,48 +347,104 @@ fn prepare(
     Ok(out)
 }
 
-/// Logits (n_target, vocab) at the positions that predict the target tokens.
-fn target_logits(lm: &LoadedModel, ex: &Example, mode: Mode, level: Cached) -> Result<Tensor> {
+/// The frame's per-slot image features, from what the example caches.
+fn slot_features(lm: &LoadedModel, ex: &Example, mode: Mode, level: Cached) -> Result<Tensor> {
     let per_tile = match level {
         Cached::Connector => ex.features.clone(),
         Cached::Tower => lm.model.connector.forward(&ex.features)?,
         Cached::Pixels => lm.model.image_features(&ex.features, mode)?,
     };
-    let features = fill_slots(per_tile, ex.slots)?;
-    supervised_logits(&lm.model, &ex.ids, ex.n_prompt, &features, mode)
+    Ok(fill_slots(per_tile, ex.slots)?)
 }
 
-/// Logits (ids.len() - n_prompt, vocab) at the positions that predict the tokens after the
-/// prompt, for `ids` = prompt + target and the frame's per-slot image `features`.
+/// One sequence of a batched pass: prompt + target ids and its frame's per-slot image features.
+pub(crate) struct Supervised<'a> {
+    pub(crate) ids: &'a [u32],
+    pub(crate) n_prompt: usize,
+    pub(crate) features: &'a Tensor,
+}
+
+/// Logits at the positions that predict the tokens after each prompt, every sequence's rows
+/// in order: (sum of targets, vocab), and those tokens. The sequences are right-padded to one length and run as
+/// one batch: under the causal mask no position sees the padding after it, so each sequence's
+/// rows are what it alone would give, and one pass replaces one per sequence (a small model's
+/// step is op overhead more than arithmetic).
 pub(crate) fn supervised_logits(
     model: &crate::model::SmolVlm,
-    ids: &[u32],
-    n_prompt: usize,
-    features: &Tensor,
+    seqs: &[Supervised<'_>],
     mode: Mode,
-) -> Result<Tensor> {
-    let n_target = ids.len() - n_prompt;
-    let t = Tensor::new(ids, model.text.device())?.unsqueeze(0)?;
+) -> Result<(Tensor, Vec<u32>)> {
+    let dev = model.text.device();
+    let len = seqs.iter().map(|s| s.ids.len()).max().unwrap_or(0);
+    let mut rows = Vec::new();
+    let embeds = seqs
+        .iter()
+        .enumerate()
+        .map(|(b, s)| {
+            // Position p predicts token p + 1.
+            rows.extend((s.n_prompt - 1..s.ids.len() - 1).map(|p| (b * len + p) as u32));
+            let ids = Tensor::new(s.ids, dev)?.unsqueeze(0)?;
+            let e = model.merge_embeds(&ids, s.features)?;
+            Ok(e.pad_with_zeros(1, 0, len - s.ids.len())?)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let x = Tensor::cat(&embeds, 0)?;
     let mut kv = model.text.new_cache();
-    let h = model.forward(&t, Some(features), &mut kv, mode)?;
-    // Only the supervised rows reach lm_head (position p predicts token p + 1).
-    let sup = h.squeeze(0)?.narrow(0, n_prompt - 1, n_target)?;
-    Ok(model.text.logits(&sup)?)
+    let h = model.text.forward_embeds(&x, &mut kv, mode)?;
+    let hidden = h.dim(2)?;
+    // Only the supervised rows reach lm_head.
+    let sup = h
+        .reshape((seqs.len() * len, hidden))?
+        .index_select(&Tensor::new(rows, dev)?, 0)?;
+    let targets = seqs
+        .iter()
+        .flat_map(|s| s.ids[s.n_prompt..].iter().copied())
+        .collect();
+    Ok((model.text.logits(&sup)?, targets))
 }
 
-/// Mean NLL over the batch's target tokens.
+/// The NLL of each target under its row of `logits` (n, vocab): (n,).
+pub(crate) fn token_nll(logits: &Tensor, targets: &[u32]) -> Result<Tensor> {
+    let t = Tensor::new(targets, logits.device())?.unsqueeze(1)?;
+    let logp = candle_nn::ops::log_softmax(logits, candle_core::D::Minus1)?;
+    Ok(logp.gather(&t, 1)?.squeeze(1)?.neg()?)
+}
+
+/// Logits at the target positions of every example (one batched pass) and the targets.
+fn batch_logits(
+    lm: &LoadedModel,
+    batch: &[&Example],
+    mode: Mode,
+    level: Cached,
+) -> Result<(Tensor, Vec<u32>)> {
+    let features = batch
+        .iter()
+        .map(|ex| slot_features(lm, ex, mode, level))
+        .collect::<Result<Vec<_>>>()?;
+    let seqs: Vec<Supervised> = batch
+        .iter()
+        .zip(&features)
+        .map(|(ex, f)| Supervised {
+            ids: &ex.ids,
+            n_prompt: ex.n_prompt,
+            features: f,
+        })
+        .collect();
+    supervised_logits(&lm.model, &seqs, mode)
+}
+
+/// Mean over the batch of each frame's mean NLL over its target tokens.
 pub(crate) fn batch_loss(lm: &LoadedModel, batch: &[&Example], level: Cached) -> Result<Tensor> {
-    let mut total: Option<Tensor> = None;
-    for ex in batch {
-        let logits = target_logits(lm, ex, Mode::Train, level)?;
-        let target = Tensor::new(&ex.ids[ex.n_prompt..], logits.device())?;
-        let nll = candle_nn::loss::cross_entropy(&logits, &target)?;
-        total = Some(match total {
-            Some(t) => (t + nll)?,
-            None => nll,
-        });
-    }
-    Ok((total.expect("non-empty batch") / batch.len() as f64)?)
+    let (logits, targets) = batch_logits(lm, batch, Mode::Train, level)?;
+    let weights: Vec<f32> = batch
+        .iter()
+        .flat_map(|ex| {
+            let n = ex.n_target;
+            std::iter::repeat_n(1.0 / (n * batch.len()) as f32, n)
+        })
+        .collect();
+    let w = Tensor::new(weights, logits.device())?;
+    Ok((token_nll(&logits, &targets)? * w)?.sum_all()?)
 }
 
 /// Gradients of the mean of the micro-batches' mean losses, summed one backward pass per
@@ -453,6 +509,9 @@ impl Baseline {
     }
 }
 
+/// Validation frames per batched pass.
+const EVAL_CHUNK: usize = 16;
+
 fn evaluate(
     lm: &LoadedModel,
     val: &[Example],
@@ -470,33 +529,44 @@ fn evaluate(
     let (mut mae, mut base_mae) = ([0.0f64; DIMS], [0.0f64; DIMS]);
     let mut refusals = 0;
     let mut loss = 0.0f64;
-    for ex in &val[..n] {
-        let logits = target_logits(lm, ex, Mode::Infer, level)?;
-        let want = &ex.ids[ex.n_prompt..];
-        let target = Tensor::new(want, logits.device())?;
-        loss += candle_nn::loss::cross_entropy(&logits, &target)?.to_scalar::<f32>()? as f64;
-        // Teacher-forced, constrained as deployed decoding is: at each position the argmax
-        // among the tokens the codec allows after the true prefix.
-        let pred = (0..ex.n_target)
-            .map(|p| {
-                let allowed = codec.allowed_next(&want[..p]);
-                greedy_among(&logits.get(p)?, &allowed)?.ok_or_else(|| {
-                    Error::Invalid(format!("the codec allows no token at target position {p}"))
+    // Batched as in training, one pass per chunk.
+    for chunk in val[..n].chunks(EVAL_CHUNK) {
+        let refs: Vec<&Example> = chunk.iter().collect();
+        let (all, targets) = batch_logits(lm, &refs, Mode::Infer, level)?;
+        let nll = token_nll(&all, &targets)?.to_vec1::<f32>()?;
+        let mut row = 0;
+        for ex in chunk {
+            let logits = all.narrow(0, row, ex.n_target)?;
+            let want = &ex.ids[ex.n_prompt..];
+            loss += nll[row..row + ex.n_target]
+                .iter()
+                .map(|&x| x as f64)
+                .sum::<f64>()
+                / ex.n_target as f64;
+            row += ex.n_target;
+            // Teacher-forced, constrained as deployed decoding is: at each position the argmax
+            // among the tokens the codec allows after the true prefix.
+            let pred = (0..ex.n_target)
+                .map(|p| {
+                    let allowed = codec.allowed_next(&want[..p]);
+                    greedy_among(&logits.get(p)?, &allowed)?.ok_or_else(|| {
+                        Error::Invalid(format!("the codec allows no token at target position {p}"))
+                    })
                 })
-            })
-            .collect::<Result<Vec<u32>>>()?;
-        // Action tokens only: the last target is the end token.
-        for p in 0..ex.n_target - 1 {
-            hit += (pred[p] == want[p]) as usize;
-            base_hit += (base.tokens[p] == want[p]) as usize;
-            count += 1;
-        }
-        let (action, refusal) = codec.decide(&pred);
-        refusals += refusal.is_some() as u64;
-        let (a, t) = (action.to_array(), ex.action.to_array());
-        for d in 0..DIMS {
-            mae[d] += (a[d] - t[d]).abs() as f64;
-            base_mae[d] += (base.median[d] - t[d]).abs() as f64;
+                .collect::<Result<Vec<u32>>>()?;
+            // Action tokens only: the last target is the end token.
+            for p in 0..ex.n_target - 1 {
+                hit += (pred[p] == want[p]) as usize;
+                base_hit += (base.tokens[p] == want[p]) as usize;
+                count += 1;
+            }
+            let (action, refusal) = codec.decide(&pred);
+            refusals += refusal.is_some() as u64;
+            let (a, t) = (action.to_array(), ex.action.to_array());
+            for d in 0..DIMS {
+                mae[d] += (a[d] - t[d]).abs() as f64;
+                base_mae[d] += (base.median[d] - t[d]).abs() as f64;
+            }
         }
     }
     Ok(Evaluation {
@@ -554,10 +624,13 @@ mod tests {
         vars.iter().map(|v| v.as_tensor().copy().unwrap()).collect()
     }
 
-    /// `grad_accum = 4` with batches of 4 is one batch of 16: the same loss, gradients and
-    /// AdamW step (the shipped 256M recipe accumulates 4).
-    #[test]
-    fn four_micro_batches_of_four_equal_one_batch_of_sixteen() {
+    /// The tiny scaffold (F32) with the demo recipe and a contract over fixed ranges.
+    fn tiny() -> (
+        tempfile::TempDir,
+        LoadedModel,
+        Recipe,
+        Box<dyn ActionCodec + Send + Sync>,
+    ) {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("tiny");
         write_scaffold(
@@ -570,7 +643,7 @@ mod tests {
         )
         .unwrap();
         let recipe = Recipe::parse(super::super::recipe::DEMO, "demo", &[]).unwrap();
-        let mut lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
+        let lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
         let limits = [
             crate::action::Interval::new(-0.5, 0.5),
             crate::action::Interval::new(-1.0, 1.0),
@@ -583,39 +656,105 @@ mod tests {
         )
         .unwrap();
         let codec = contract.codec().unwrap();
+        (tmp, lm, recipe, codec)
+    }
+
+    /// Frame `i` of a test batch: one of 4 images, its own action and target tokens.
+    fn example(lm: &LoadedModel, codec: &dyn ActionCodec, i: u32, instruction: &str) -> Example {
         let tile = lm.processor.tile_size() as u32;
-        // 16 frames, 4 images x 4 actions, each with its own target tokens.
-        let examples: Vec<Example> = (0..16u32)
-            .map(|i| {
-                let img = image::RgbImage::from_fn(tile, tile, |x, y| {
-                    let k = i / 4;
-                    image::Rgb([(x * 7 + k * 60) as u8, (y * 5) as u8, (x ^ y) as u8])
-                });
-                let action = Action::from_array([0.06 * i as f32 - 0.45, 0.9 - 0.11 * i as f32]);
-                let enc = lm.processor.encode(&img, "drive to the red cube").unwrap();
-                let tiles = unique_tiles(&enc.pixels).unwrap();
-                let features = lm.model.image_features(&tiles, Mode::Infer).unwrap();
-                let target = codec.encode(action);
-                let n_prompt = enc.input_ids.len();
-                let mut ids = enc.input_ids;
-                ids.extend(&target);
-                Example {
-                    ids,
-                    n_prompt,
-                    n_target: target.len(),
-                    features,
-                    slots: enc.pixels.tensor.dim(0).unwrap(),
-                    action,
-                }
-            })
-            .collect();
-        let cfg = recipe.lora.config(dir.to_str().unwrap()).unwrap();
+        let img = image::RgbImage::from_fn(tile, tile, |x, y| {
+            let k = i / 4;
+            image::Rgb([(x * 7 + k * 60) as u8, (y * 5) as u8, (x ^ y) as u8])
+        });
+        let action = Action::from_array([0.06 * i as f32 - 0.45, 0.9 - 0.11 * i as f32]);
+        let enc = lm.processor.encode(&img, instruction).unwrap();
+        let tiles = unique_tiles(&enc.pixels).unwrap();
+        let features = lm.model.image_features(&tiles, Mode::Infer).unwrap();
+        let target = codec.encode(action);
+        let n_prompt = enc.input_ids.len();
+        let mut ids = enc.input_ids;
+        ids.extend(&target);
+        Example {
+            ids,
+            n_prompt,
+            n_target: target.len(),
+            features,
+            slots: enc.pixels.tensor.dim(0).unwrap(),
+            action,
+        }
+    }
+
+    /// LoRA on the demo targets with both factors random (B = 0 at init would leave every A
+    /// gradient zero).
+    fn adapted(lm: &mut LoadedModel, recipe: &Recipe) -> Vec<Var> {
+        let cfg = recipe.lora.config("tiny").unwrap();
         let adapter = LoraAdapter::init(&mut lm.model, cfg, 3).unwrap();
-        // B = 0 at init would leave every A gradient zero; make both factors matter.
         for p in &adapter.params {
             p.b.set(&p.b.randn_like(0.0, 0.02).unwrap()).unwrap();
         }
-        let vars = adapter.vars();
+        adapter.vars()
+    }
+
+    /// Sequences of different lengths in one padded pass give each sequence's own logits and
+    /// the gradients of separate passes: the padding after a sequence never reaches it.
+    #[test]
+    fn a_padded_batch_gives_what_each_sequence_gives_alone() {
+        let (_tmp, mut lm, recipe, codec) = tiny();
+        let vars = adapted(&mut lm, &recipe);
+        let instructions = [
+            "stop",
+            "drive to the red cube",
+            "go to the blue ball on the left",
+        ];
+        let examples: Vec<Example> = (0..6u32)
+            .map(|i| example(&lm, codec.as_ref(), i * 3, instructions[i as usize % 3]))
+            .collect();
+        let lens: std::collections::BTreeSet<usize> =
+            examples.iter().map(|e| e.ids.len()).collect();
+        assert_eq!(
+            lens.len(),
+            3,
+            "the test needs sequences of different lengths"
+        );
+        let all: Vec<&Example> = examples.iter().collect();
+        let (batched, targets) = batch_logits(&lm, &all, Mode::Train, Cached::Connector).unwrap();
+        let alone: Vec<Tensor> = all
+            .iter()
+            .map(|e| {
+                batch_logits(&lm, &[e], Mode::Train, Cached::Connector)
+                    .unwrap()
+                    .0
+            })
+            .collect();
+        let alone = Tensor::cat(&alone, 0).unwrap();
+        assert_eq!(targets.len(), alone.dim(0).unwrap());
+        let d = crate::model::vision::max_abs_diff(&batched, &alone).unwrap();
+        assert!(d <= 1e-5 * max_abs(&alone), "logits differ by {d}");
+        // The batch loss is the mean of the frames' losses, and so are its gradients.
+        let (batch_grads, batch_loss_value) =
+            accumulated_grads(&lm, &vars, std::slice::from_ref(&all), Cached::Connector).unwrap();
+        let singles: Vec<Vec<&Example>> = all.iter().map(|e| vec![*e]).collect();
+        let (mean_grads, mean_loss) =
+            accumulated_grads(&lm, &vars, &singles, Cached::Connector).unwrap();
+        assert!((batch_loss_value - mean_loss).abs() <= 1e-5 * mean_loss);
+        let scale = mean_grads.iter().map(max_abs).fold(0.0, f32::max);
+        assert!(scale > 1e-4, "no gradient to compare ({scale})");
+        for (i, (a, b)) in batch_grads.iter().zip(&mean_grads).enumerate() {
+            let d = crate::model::vision::max_abs_diff(a, b).unwrap();
+            assert!(d <= 1e-5 * scale, "parameter {i}: gradients differ by {d}");
+        }
+    }
+
+    /// `grad_accum = 4` with batches of 4 is one batch of 16: the same loss, gradients and
+    /// AdamW step (the shipped 256M recipe accumulates 4).
+    #[test]
+    fn four_micro_batches_of_four_equal_one_batch_of_sixteen() {
+        let (_tmp, mut lm, recipe, codec) = tiny();
+        // 16 frames, 4 images x 4 actions, each with its own target tokens.
+        let examples: Vec<Example> = (0..16u32)
+            .map(|i| example(&lm, codec.as_ref(), i, "drive to the red cube"))
+            .collect();
+        let vars = adapted(&mut lm, &recipe);
         let all: Vec<&Example> = examples.iter().collect();
         let micro: Vec<Vec<&Example>> = all.chunks(4).map(<[_]>::to_vec).collect();
         let (one, loss_one) =
