@@ -365,10 +365,10 @@ pub(crate) struct Supervised<'a> {
 }
 
 /// Logits at the positions that predict the tokens after each prompt, every sequence's rows
-/// in order: (sum of targets, vocab), and those tokens. The sequences are right-padded to one length and run as
-/// one batch: under the causal mask no position sees the padding after it, so each sequence's
-/// rows are what it alone would give, and one pass replaces one per sequence (a small model's
-/// step is op overhead more than arithmetic).
+/// in order: (sum of targets, vocab), and those tokens. The sequences are right-padded to one
+/// length and run as one batch: under the causal mask no position sees the padding after it,
+/// so each sequence's rows are what it alone would give, and one pass replaces one per
+/// sequence (a small model's step is much op overhead, docs/train-bench.md).
 pub(crate) fn supervised_logits(
     model: &crate::model::SmolVlm,
     seqs: &[Supervised<'_>],
