@@ -376,13 +376,15 @@ pub(crate) fn supervised_logits(
 ) -> Result<(Tensor, Vec<u32>)> {
     let dev = model.text.device();
     let len = seqs.iter().map(|s| s.ids.len()).max().unwrap_or(0);
-    let mut rows = Vec::new();
-    let embeds = seqs
+    // Position p predicts token p + 1; row b * len + p of the flattened batch.
+    let rows: Vec<u32> = seqs
         .iter()
         .enumerate()
-        .map(|(b, s)| {
-            // Position p predicts token p + 1.
-            rows.extend((s.n_prompt - 1..s.ids.len() - 1).map(|p| (b * len + p) as u32));
+        .flat_map(|(b, s)| (s.n_prompt - 1..s.ids.len() - 1).map(move |p| (b * len + p) as u32))
+        .collect();
+    let embeds = seqs
+        .iter()
+        .map(|s| {
             let ids = Tensor::new(s.ids, dev)?.unsqueeze(0)?;
             let e = model.merge_embeds(&ids, s.features)?;
             Ok(e.pad_with_zeros(1, 0, len - s.ids.len())?)
