@@ -13,6 +13,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/aarch64-env.sh
+source scripts/validate-builds.sh
 skip_unit=0 frames=40 work=""
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -46,18 +47,11 @@ echo "== the quick demo's policy, on x86"
 d="$work/demo"
 # No binfmt handler is assumed: aarch64 binaries run through qemu explicitly.
 on_aarch64() { qemu-aarch64 "$a64" "$@"; }
-validate() { # RUNNER NAME QUANT
-    local rc=0
-    "$1" validate --reference "$d/checkpoints/demo-merged" --candidate "$d/export/demo-$3.gguf" \
-        --data "$d/data/demo" --max-frames "$frames" --out "$work/$2-$3" || rc=$?
-    # 0 pass, 1 fail: both are answers; 2 could not run.
-    [ "$rc" -le 1 ] || { echo "test-aarch64.sh: $2 validate $3 could not run (exit $rc)" >&2; exit 1; }
-}
 for q in f32 q4_k_m; do
     echo "== validate $q: x86"
-    validate "$x86" x86 "$q"
+    validate_with "$x86" x86 "$q"
     echo "== validate $q: aarch64 (qemu)"
-    validate on_aarch64 aarch64 "$q"
+    validate_with on_aarch64 aarch64 "$q"
 done
 t2=$(date +%s)
 echo "== bench q4_k_m: aarch64 (qemu)"
@@ -65,30 +59,8 @@ on_aarch64 bench --model "$d/export/demo-q4_k_m.gguf" --frames "$d/data/demo/ima
     --threads 2 --json "$work/aarch64-bench.json"
 t3=$(date +%s)
 
-python3 - "$work" "$((t1 - t0))" "$((t2 - t1))" "$((t3 - t2))" <<'PY'
-import json, sys
-work, unit_s, e2e_s, bench_s = sys.argv[1], *map(int, sys.argv[2:])
-def load(arch, q):
-    r = json.load(open(f"{work}/{arch}-{q}/report.json"))
-    for w in r["worst"]:
-        w.pop("copy", None)  # where the frame was copied: differs by folder only
-    return {k: r[k] for k in ("frames", "drift", "conversion", "quantization", "quality", "worst", "verdict")}
-out = {"unit_tests_s": unit_s, "validate_s": e2e_s, "bench_s": bench_s}
-for q in ("f32", "q4_k_m"):
-    x, a = load("x86", q), load("aarch64", q)
-    out[q] = {
-        "frames": x["frames"],
-        "token_agreement_with_fp32": {"x86": x["drift"]["token_agreement"], "aarch64": a["drift"]["token_agreement"]},
-        "quality": {"x86": x["quality"], "aarch64": a["quality"]},
-        "verdict": {"x86": x["verdict"]["pass"], "aarch64": a["verdict"]["pass"]},
-        "differing_fields": sorted(k for k in x if x[k] != a[k]),
-    }
-bench = json.load(open(f"{work}/aarch64-bench.json"))
-out["aarch64_bench_p50_ms_emulated"] = bench["end_to_end"]["p50_ms"]
-json.dump(out, open(f"{work}/aarch64.json", "w"), indent=1)
-print(json.dumps(out, indent=1))
-bad = out["f32"]["differing_fields"]
-if bad:
-    sys.exit(f"test-aarch64.sh: the F32 policy answers differently on aarch64: {bad}")
-print("aarch64 F32 answers equal the x86 run's")
-PY
+p50=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["end_to_end"]["p50_ms"])' \
+    "$work/aarch64-bench.json")
+python3 scripts/compare_validates.py "$work" x86 aarch64 "$work/aarch64.json" \
+    unit_tests_s=$((t1 - t0)) validate_s=$((t2 - t1)) bench_s=$((t3 - t2)) \
+    aarch64_bench_p50_ms_emulated="$p50"

@@ -13,7 +13,46 @@ pub(crate) fn init_backend() {
         llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());
         // SAFETY: no arguments; idempotent in llama.cpp.
         unsafe { sys::llama_backend_init() };
+        if cfg!(feature = "cuda") && gpu_devices().is_empty() {
+            // ggml registers no CUDA device when cudart finds no driver or no GPU; llama.cpp
+            // then runs every layer on the CPU, which a user who built for the GPU must hear.
+            tracing::warn!(
+                "this litevla was built with CUDA, but llama.cpp found no CUDA device (no NVIDIA \
+                 driver or no GPU; ggml_cuda_init's error says which): the engine runs on the CPU"
+            );
+        }
     });
+}
+
+/// The GPUs ggml registered, as "CUDA0: NVIDIA H100 80GB HBM3, 81079 MiB"; empty in a CPU build
+/// and where the CUDA backend found no device.
+pub(crate) fn gpu_devices() -> Vec<String> {
+    let text = |p: *const c_char| {
+        if p.is_null() {
+            String::new()
+        } else {
+            // SAFETY: ggml returns NUL-terminated strings that live as long as the device.
+            unsafe { CStr::from_ptr(p) }.to_string_lossy().into_owned()
+        }
+    };
+    // SAFETY: the registry is filled by llama_backend_init (callers run init_backend first);
+    // indices below the count are valid devices.
+    unsafe {
+        (0..sys::ggml_backend_dev_count())
+            .map(|i| sys::ggml_backend_dev_get(i))
+            .filter(|&d| sys::ggml_backend_dev_type(d) == sys::GGML_BACKEND_DEVICE_TYPE_GPU)
+            .map(|d| {
+                let (mut free, mut total) = (0usize, 0usize);
+                sys::ggml_backend_dev_memory(d, &mut free, &mut total);
+                format!(
+                    "{}: {}, {} MiB",
+                    text(sys::ggml_backend_dev_name(d)),
+                    text(sys::ggml_backend_dev_description(d)),
+                    total >> 20
+                )
+            })
+            .collect()
+    }
 }
 
 /// llama.cpp's and ggml's log callbacks as they are now, to put back after a swap.

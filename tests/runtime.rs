@@ -10,7 +10,9 @@ use litevla::action::{ActionContract, CodecKind, CodecRequest, Interval};
 use litevla::export::{export, ExportOptions, Quant};
 use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use litevla::model::LoadedModel;
-use litevla::runtime::{open_policy, EngineOptions, LayoutChunk, LlamaPolicy, PolicySpec};
+use litevla::runtime::{
+    open_policy, EngineOptions, ImageEmbeddingCache, LayoutChunk, LlamaPolicy, PolicySpec,
+};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -183,6 +185,34 @@ fn llama_lays_out_the_prompt_as_candle_and_one_encode_equals_two() {
             assert_eq!(full.image_encodes() - fa, 2, "encodes without reuse");
         }
     }
+}
+
+/// The sensitivity sweep's shared cache: a policy on the same mmproj encodes no frame another
+/// already encoded, the instructions of a frame share its encode, and the logits are
+/// bit-identical to a policy that encodes every frame itself.
+#[test]
+fn a_shared_image_cache_encodes_each_frame_once_across_policies_with_the_same_logits() {
+    let f = fixture();
+    let (_, gguf) = &f.bins;
+    let mmproj = spec(gguf, None, exact()).mmproj_path().unwrap();
+    let cached = EngineOptions {
+        image_embeddings: Some(ImageEmbeddingCache::new()),
+        ..exact()
+    };
+    let mut plain = LlamaPolicy::open(gguf, &mmproj, None, &exact()).unwrap();
+    let mut first = LlamaPolicy::open(gguf, &mmproj, None, &cached).unwrap();
+    let mut second = LlamaPolicy::open(gguf, &mmproj, None, &cached).unwrap();
+    for frame in &frames() {
+        for instruction in INSTRUCTIONS {
+            let want = plain.prompt_logits(frame, instruction).unwrap();
+            assert_eq!(first.prompt_logits(frame, instruction).unwrap(), want);
+            assert_eq!(second.prompt_logits(frame, instruction).unwrap(), want);
+        }
+    }
+    let n = frames().len() as u64;
+    assert_eq!(plain.image_encodes(), n * INSTRUCTIONS.len() as u64);
+    assert_eq!(first.image_encodes(), n, "one encode per frame");
+    assert_eq!(second.image_encodes(), 0, "every frame from the cache");
 }
 
 #[test]

@@ -192,6 +192,17 @@ fn build_description(llama: bool) -> String {
     let mut s = format!("CPU {cpu}; rustc target features: {}", isa.join(" "));
     if llama {
         s += &format!("; ggml: {}", crate::llama_backend::system_info());
+        if cfg!(feature = "cuda") {
+            let gpus = crate::llama_backend::gpu_devices();
+            s += &format!(
+                "; GPUs: {}",
+                if gpus.is_empty() {
+                    "none found".to_string()
+                } else {
+                    gpus.join(", ")
+                }
+            );
+        }
     }
     s
 }

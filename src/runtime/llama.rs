@@ -4,7 +4,7 @@
 //! make it fast are not reachable there: `use_extra_bufts` (weight repacking, which crashes on
 //! AMX builds) and the image embeddings (to feed one encode to both image chunks).
 
-use super::EngineOptions;
+use super::{EngineOptions, ImageEmbeddingCache};
 use crate::action::{ActionCodec, ActionContract, Vocab};
 use crate::model::generate::argmax_among;
 use crate::model::processor::chat_prompt;
@@ -163,6 +163,9 @@ pub struct LlamaPolicy {
     reuse_tile_embedding: bool,
     /// Vision encodes run so far: shows whether the tile embedding was reused.
     image_encodes: u64,
+    image_cache: Option<ImageEmbeddingCache>,
+    /// The current frame's pixel hash, when there is a cache to look it up in.
+    frame_hash: Option<[u8; 32]>,
     text_path: PathBuf,
 }
 
@@ -267,8 +270,13 @@ impl LlamaPolicy {
             max_new_tokens,
             reuse_tile_embedding: opts.reuse_tile_embedding,
             image_encodes: 0,
+            image_cache: opts.image_embeddings.clone(),
+            frame_hash: None,
             text_path: text.to_path_buf(),
         };
+        if let Some(cache) = &me.image_cache {
+            cache.bind(mmproj)?;
+        }
         // mtmd does not expose the tile size; any size gives the same 1x1 layout.
         let probe = crate::policy::probe_frame(64);
         let (chunks, _) = me.tokenize(&probe, "")?;
@@ -280,7 +288,8 @@ impl LlamaPolicy {
         self.codec.as_ref()
     }
 
-    /// How many image chunks mtmd has encoded since `open` (two per frame without reuse).
+    /// How many image chunks mtmd has encoded since `open` (two per frame without reuse, none
+    /// for a frame whose embeddings the shared cache already holds).
     pub fn image_encodes(&self) -> u64 {
         self.image_encodes
     }
@@ -386,6 +395,9 @@ impl LlamaPolicy {
         let (mut encode, mut prefill) = (Duration::ZERO, Duration::ZERO);
         let mut n_past: i32 = 0;
         let mut embd: Option<*mut f32> = None;
+        // A cached embedding, owned here while llama.cpp reads it.
+        let mut held: Option<std::sync::Arc<Vec<f32>>> = None;
+        let mut image = 0;
         let last = list.len() - 1;
         for (i, &c) in list.iter().enumerate() {
             let t = Instant::now();
@@ -407,15 +419,9 @@ impl LlamaPolicy {
                     r
                 } else {
                     if embd.is_none() || !reuse {
-                        let r = sys::mtmd_encode_chunk(self.mtmd.0.as_ptr(), c);
-                        if r != 0 {
-                            return Err(Error::Invalid(format!(
-                                "mtmd could not encode image chunk {i} (code {r})"
-                            )));
-                        }
-                        embd = Some(sys::mtmd_get_output_embd(self.mtmd.0.as_ptr()));
-                        self.image_encodes += 1;
+                        embd = Some(self.image_embedding(c, i, image, &mut held)?);
                     }
+                    image += 1;
                     encode += t.elapsed();
                     let t = Instant::now();
                     let r = sys::mtmd_helper_decode_image_chunk(
@@ -444,6 +450,50 @@ impl LlamaPolicy {
         Ok((n_past, encode, prefill))
     }
 
+    /// The embedding of image chunk `c` (prompt chunk `i`, the frame's `image`-th), from the
+    /// shared cache when it holds it (kept alive in `held`), else encoded by mtmd (and cached).
+    /// The pointer is valid until the next encode or until `held` changes.
+    ///
+    /// # Safety
+    /// `c` is an image chunk of a live chunk list of this policy.
+    unsafe fn image_embedding(
+        &mut self,
+        c: *const sys::mtmd_input_chunk,
+        i: usize,
+        image: usize,
+        held: &mut Option<std::sync::Arc<Vec<f32>>>,
+    ) -> Result<*mut f32> {
+        let key = self
+            .image_cache
+            .as_ref()
+            .zip(self.frame_hash.as_ref())
+            .map(|(cache, frame)| (cache, ImageEmbeddingCache::key(frame, image)));
+        if let Some(hit) = key.as_ref().and_then(|(cache, k)| cache.get(k)) {
+            // mtmd only reads the buffer it is handed (mtmd_helper_decode_image_chunk).
+            let p = hit.as_ptr() as *mut f32;
+            *held = Some(hit);
+            return Ok(p);
+        }
+        // SAFETY: live mtmd context and chunk (the caller's contract).
+        let r = unsafe { sys::mtmd_encode_chunk(self.mtmd.0.as_ptr(), c) };
+        if r != 0 {
+            return Err(Error::Invalid(format!(
+                "mtmd could not encode image chunk {i} (code {r})"
+            )));
+        }
+        self.image_encodes += 1;
+        // SAFETY: after a successful encode mtmd's output holds n_tokens x n_embd_inp floats.
+        let p = unsafe { sys::mtmd_get_output_embd(self.mtmd.0.as_ptr()) };
+        if let Some((cache, k)) = key {
+            let n = unsafe {
+                sys::mtmd_input_chunk_get_n_tokens(c)
+                    * sys::llama_model_n_embd_inp(self.model.0.as_ptr()) as usize
+            };
+            cache.put(k, unsafe { std::slice::from_raw_parts(p, n) }.to_vec());
+        }
+        Ok(p)
+    }
+
     /// The next-token logits after the prompt for this frame (what the first answer token is
     /// chosen from); for checking the engine against references.
     pub fn prompt_logits(
@@ -463,6 +513,10 @@ impl LlamaPolicy {
         instruction: &str,
     ) -> Result<(Chunks, Bitmap)> {
         let out = self.tokenize(frame, instruction)?;
+        self.frame_hash = self
+            .image_cache
+            .as_ref()
+            .map(|_| ImageEmbeddingCache::frame_hash(frame));
         crate::policy::ensure_fits_context(
             self.positions(&out.0),
             self.max_new_tokens,

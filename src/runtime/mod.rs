@@ -2,10 +2,12 @@
 //! benchmark. See docs/runtime.md.
 
 pub mod bench;
+pub mod image_cache;
 pub mod integrity;
 pub mod llama;
 pub mod text;
 
+pub use image_cache::ImageEmbeddingCache;
 pub use integrity::ReleaseGate;
 pub use llama::{LayoutChunk, LlamaPolicy};
 
@@ -45,6 +47,9 @@ pub struct EngineOptions {
     /// With a 1x1 tile grid, encode the frame once and feed the embedding to both image chunks
     /// (tile and overview are the same pixels). Off only to prove the outputs identical.
     pub reuse_tile_embedding: bool,
+    /// Image embeddings shared with other policies on the same mmproj file and frames, so each
+    /// frame is encoded once across them (the sensitivity sweep); `None`: encode every frame.
+    pub image_embeddings: Option<ImageEmbeddingCache>,
 }
 
 impl Default for EngineOptions {
@@ -58,6 +63,7 @@ impl Default for EngineOptions {
             no_repack: None,
             f32_kv_cache: false,
             reuse_tile_embedding: true,
+            image_embeddings: None,
         }
     }
 }
@@ -178,9 +184,7 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
             spec.model
         )));
     }
-    // The GPU when built with `cuda` and one is present, else the CPU.
-    let device = candle_core::Device::cuda_if_available(0)?;
-    let mut lm = LoadedModel::load(&spec.model, &device)?;
+    let mut lm = LoadedModel::load(&spec.model, &candle_device())?;
     if let Some(dir) = &spec.adapter {
         LoraAdapter::load(&mut lm.model, dir)?;
     }
@@ -191,6 +195,20 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
     let policy = CandlePolicy::new(lm, &contract)?
         .with_limits(spec.engine.n_ctx as usize, spec.engine.max_new_tokens)?;
     Ok(Box::new(policy))
+}
+
+/// GPU 0 for the candle reference when built with `candle-cuda` and it answers, else the CPU
+/// (saying why, so a GPU build that falls back is not silently slow).
+fn candle_device() -> candle_core::Device {
+    #[cfg(feature = "candle-cuda")]
+    match candle_core::Device::new_cuda(0) {
+        Ok(d) => return d,
+        Err(e) => tracing::warn!(
+            "this litevla was built with candle-cuda, but CUDA device 0 is not usable ({e}): \
+             the candle reference runs on the CPU"
+        ),
+    }
+    candle_core::Device::Cpu
 }
 
 /// The checkpoint's and the adapter's contract files; when both exist they must agree.

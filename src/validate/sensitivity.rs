@@ -18,7 +18,7 @@ use crate::export::quantize::{bits_per_weight, quantize, type_name, TensorOverri
 use crate::export::{quantizable, tensor_types};
 use crate::policy::{Decision, Policy};
 use crate::report::{chart, write_chart, Axis, Bars, LineChart, Marker, Page, Series, Tone};
-use crate::runtime::{EngineOptions, PolicySpec};
+use crate::runtime::{EngineOptions, ImageEmbeddingCache, PolicySpec};
 use crate::{Error, Result};
 use candle_core::quantized::GgmlDType;
 use indicatif::ProgressBar;
@@ -128,6 +128,9 @@ struct Judge<'a> {
     contract: ActionContract,
     codec: Box<dyn ActionCodec + Send + Sync>,
     opts: &'a SensitivityOptions,
+    /// The F32 mmproj's embeddings of the frames: every candidate that keeps that file (the
+    /// text groups, most of the sweep) reuses them instead of encoding each frame again.
+    f32_images: ImageEmbeddingCache,
 }
 
 impl<'a> Judge<'a> {
@@ -149,6 +152,7 @@ impl<'a> Judge<'a> {
             contract,
             codec,
             opts,
+            f32_images: ImageEmbeddingCache::new(),
         })
     }
 
@@ -156,7 +160,10 @@ impl<'a> Judge<'a> {
         let spec = PolicySpec {
             model: text.display().to_string(),
             mmproj: Some(mmproj.to_path_buf()),
-            engine: self.opts.engine.clone(),
+            engine: EngineOptions {
+                image_embeddings: (mmproj == self.opts.f32_mmproj).then(|| self.f32_images.clone()),
+                ..self.opts.engine.clone()
+            },
             ..Default::default()
         };
         let (mut p, _) = open_checked(&spec, Some(&self.contract))?;
