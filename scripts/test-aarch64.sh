@@ -14,18 +14,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/aarch64-env.sh
 source scripts/validate-builds.sh
-skip_unit=0 frames=40 work=""
-while [ $# -gt 0 ]; do
-    case "$1" in
+read_check_args "$@"
+skip_unit=0
+for a in "${rest[@]}"; do
+    case "$a" in
         --skip-unit) skip_unit=1 ;;
-        --frames) frames="$2"; shift ;;
-        --work) work="$2"; shift ;;
-        *) echo "test-aarch64.sh: unknown argument $1" >&2; exit 2 ;;
+        *) echo "test-aarch64.sh: unknown argument $a" >&2; exit 2 ;;
     esac
-    shift
 done
-work="${work:-$(mktemp -d)}"
-mkdir -p "$work"
 target="${CARGO_TARGET_DIR:-target}"
 a64="$target/$triple/release/litevla"
 x86="${LITEVLA_X86_BIN:-$target/release/litevla}"

@@ -14,17 +14,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/validate-builds.sh
-frames=40 work=""
-while [ $# -gt 0 ]; do
-    case "$1" in
-        --frames) frames="$2"; shift ;;
-        --work) work="$2"; shift ;;
-        *) echo "test-cuda.sh: unknown argument $1" >&2; exit 2 ;;
-    esac
-    shift
-done
-work="${work:-$(mktemp -d)}"
-mkdir -p "$work"
+read_check_args "$@"
+[ ${#rest[@]} = 0 ] || { echo "test-cuda.sh: unknown argument ${rest[0]}" >&2; exit 2; }
 target="${CARGO_TARGET_DIR:-$HOME/.cache/litevla-cuda-target}"
 # Both builds come from one target folder (they share every dependency but llama.cpp), each
 # brought up to date, so a binary from older sources is never the one tested. They link to the
