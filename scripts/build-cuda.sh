@@ -60,23 +60,33 @@ else
     archs="${CUDA_ARCHS:-87-real;90-real}"
 fi
 export CMAKE_CUDA_ARCHITECTURES="$archs"
-major=${nvcc_version%%.*}
-if [ "$major" -lt 12 ]; then
-    export CMAKE_CUDA_FLAGS="${CMAKE_CUDA_FLAGS:-} -include $PWD/scripts/cuda/cuda11-pdl.cuh"
-fi
 # candle's kernels are PTX for one compute capability (JIT-compiled for newer GPUs): the lowest.
 lowest=$(tr ';' '\n' <<<"$archs" | sed 's/-.*//' | sort -n | head -1)
 export CUDA_COMPUTE_CAP="$lowest"
 
 target="${CARGO_TARGET_DIR:-target}"
+mkdir -p "$target"
+target_abs="$(cd "$target" && pwd)"
+major=${nvcc_version%%.*}
+shim=""
+if [ "$major" -lt 12 ]; then
+    # Included from the target folder, so that the flags (and the stamp below) do not depend on
+    # where the clone is; the stamp carries the shim's hash instead.
+    mkdir -p "$target_abs/cuda-build"
+    # Copied only when it differs: a newer mtime would make CMake recompile every CUDA source.
+    cmp -s scripts/cuda/cuda11-pdl.cuh "$target_abs/cuda-build/cuda11-pdl.cuh" ||
+        cp scripts/cuda/cuda11-pdl.cuh "$target_abs/cuda-build/cuda11-pdl.cuh"
+    export CMAKE_CUDA_FLAGS="${CMAKE_CUDA_FLAGS:-} -include $target_abs/cuda-build/cuda11-pdl.cuh"
+    shim=$(sha256sum scripts/cuda/cuda11-pdl.cuh | cut -c1-16)
+fi
 # llama-cpp-sys-2 configures CMake only once per build folder, so a change of archs or flags
 # would not reach it: CUDA configures made with other settings are removed first.
-stamp="$archs|${CMAKE_CUDA_FLAGS:-}"
+stamp="$archs|${CMAKE_CUDA_FLAGS:-}|$shim"
 if [ "$(cat "$target/.litevla-cuda-stamp" 2>/dev/null)" != "$stamp" ]; then
     for cache in "$target"/release/build/llama-cpp-sys-2-*/out/build/CMakeCache.txt; do
         if [ -f "$cache" ] && grep -q '^GGML_CUDA:BOOL=ON' "$cache"; then rm -rf "$(dirname "$cache")"; fi
     done
-    mkdir -p "$target" && echo "$stamp" > "$target/.litevla-cuda-stamp"
+    echo "$stamp" > "$target/.litevla-cuda-stamp"
 fi
 # Debian's toolkit keeps its libraries in the multiarch folder, but llama-cpp-sys-2's link
 # search (find_cuda_helper) looks only under BASE/lib64 for each BASE in CUDA_LIBRARY_PATH:
@@ -84,7 +94,7 @@ fi
 # script run again when this changes.
 multiarch="/usr/lib/$(uname -m)-linux-gnu"
 if [ ! -f /usr/local/cuda/lib64/libcudart_static.a ] && [ -f "$multiarch/libcudart_static.a" ]; then
-    farm="$(cd "$target" && pwd)/cuda-libs"
+    farm="$target_abs/cuda-libs"
     mkdir -p "$farm/lib64"
     for lib in cudart_static cublas_static cublasLt_static culibos; do
         ln -sf "$multiarch/lib$lib.a" "$farm/lib64/lib$lib.a"
