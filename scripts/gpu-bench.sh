@@ -14,8 +14,9 @@
 # scripts/fetch-smollm2.sh in $LITEVLA_WEIGHTS) when that file is there, else the random-init
 # 256M of the same shapes, which times the same (the JSON says which). It carries a bins
 # contract from a one-step LoRA (the contract is what `bench` parses; one step leaves the weights
-# within one optimizer step of the base). Budget: the models and the bench take about 3 minutes
-# on a 16-core GPU machine; a cold build of both binaries takes longer than that.
+# within one optimizer step of the base). Not yet timed on a GPU machine (none lent); on the
+# 2-core CPU machine the slow step is the one-step fine-tune caching the vision features of
+# the data's 137 frames on the CPU.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=gpu-bench.json

@@ -13,7 +13,7 @@ use crate::train::checkpoint::{
     MetricsLog, RunPage,
 };
 use crate::train::optim::AdamW;
-use crate::train::trainer::{supervised_logits, token_nll, Supervised};
+use crate::train::trainer::{supervised_logits, token_nll, Supervised, EVAL_CHUNK};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
@@ -425,9 +425,6 @@ fn answer_logits<I: AsRef<[Item]>>(
         .collect();
     supervised_logits(&lm.model, &seqs, mode)
 }
-
-/// Held-out frames per batched pass.
-const EVAL_CHUNK: usize = 16;
 
 fn evaluate(lm: &LoadedModel, frames: &[Frame]) -> Result<QaEvaluation> {
     let (mut nll, mut tokens, mut hits) = (0.0f64, 0usize, 0usize);

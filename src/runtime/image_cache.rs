@@ -1,7 +1,8 @@
 //! Image embeddings kept across llama.cpp policies that share one mmproj file. The sensitivity
 //! sweep opens one policy per text tensor, each on the same F32 mmproj and the same frames, so
-//! every frame's vision encode (most of a frame's time on the 256M) would be repeated with the
-//! same inputs and the same result. Never used where encodes are timed.
+//! every frame's vision encode (on the 256M most of a frame: 1822 of 2278 ms in docs/runtime.md's
+//! Q4_K_M bench) would be repeated with the same inputs and the same result. Never used where
+//! encodes are timed.
 
 use crate::{Error, Result};
 use sha2::{Digest, Sha256};
@@ -17,7 +18,8 @@ pub struct ImageEmbeddingCache(Arc<Mutex<Store>>);
 #[derive(Default)]
 struct Store {
     mmproj: Option<PathBuf>,
-    embeddings: HashMap<[u8; 32], Arc<Vec<f32>>>,
+    /// By (frame hash, image chunk of the frame).
+    embeddings: HashMap<([u8; 32], usize), Arc<Vec<f32>>>,
 }
 
 impl ImageEmbeddingCache {
@@ -50,14 +52,6 @@ impl ImageEmbeddingCache {
         Ok(())
     }
 
-    /// The key of image chunk `chunk` of the frame whose pixels hash to `frame`.
-    pub(crate) fn key(frame: &[u8; 32], chunk: usize) -> [u8; 32] {
-        let mut h = Sha256::new();
-        h.update(frame);
-        h.update((chunk as u64).to_le_bytes());
-        h.finalize().into()
-    }
-
     /// The frame's identity: its size and pixels.
     pub(crate) fn frame_hash(frame: &image::RgbImage) -> [u8; 32] {
         let mut h = Sha256::new();
@@ -67,21 +61,14 @@ impl ImageEmbeddingCache {
         h.finalize().into()
     }
 
-    pub(crate) fn get(&self, key: &[u8; 32]) -> Option<Arc<Vec<f32>>> {
-        self.store().embeddings.get(key).cloned()
+    pub(crate) fn get(&self, frame: &[u8; 32], chunk: usize) -> Option<Arc<Vec<f32>>> {
+        self.store().embeddings.get(&(*frame, chunk)).cloned()
     }
 
-    pub(crate) fn put(&self, key: [u8; 32], embedding: Vec<f32>) {
-        self.store().embeddings.insert(key, Arc::new(embedding));
-    }
-
-    /// Embeddings held.
-    pub fn len(&self) -> usize {
-        self.store().embeddings.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
+    pub(crate) fn put(&self, frame: [u8; 32], chunk: usize, embedding: Vec<f32>) {
+        self.store()
+            .embeddings
+            .insert((frame, chunk), Arc::new(embedding));
     }
 }
 
@@ -93,7 +80,8 @@ impl PartialEq for ImageEmbeddingCache {
 
 impl std::fmt::Debug for ImageEmbeddingCache {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "ImageEmbeddingCache({} embeddings)", self.len())
+        let n = self.store().embeddings.len();
+        write!(f, "ImageEmbeddingCache({n} embeddings)")
     }
 }
 
@@ -102,7 +90,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_cache_serves_one_mmproj_only_and_keys_differ_by_frame_and_chunk() {
+    fn a_cache_serves_one_mmproj_only_and_holds_each_frame_and_chunk_apart() {
         let dir = tempfile::tempdir().unwrap();
         let (a, b) = (dir.path().join("a.gguf"), dir.path().join("b.gguf"));
         std::fs::write(&a, b"a").unwrap();
@@ -115,12 +103,13 @@ mod tests {
 
         let f1 = ImageEmbeddingCache::frame_hash(&image::RgbImage::new(4, 4));
         let f2 = ImageEmbeddingCache::frame_hash(&image::RgbImage::new(4, 5));
-        assert_ne!(f1, f2);
-        let keys = [(f1, 0), (f1, 1), (f2, 0)].map(|(f, c)| ImageEmbeddingCache::key(&f, c));
-        assert!(keys[0] != keys[1] && keys[0] != keys[2] && keys[1] != keys[2]);
-        cache.put(keys[0], vec![1.0, 2.0]);
-        assert_eq!(cache.get(&keys[0]).unwrap().as_slice(), &[1.0, 2.0]);
-        assert!(cache.get(&keys[1]).is_none());
-        assert_eq!(cache.clone().len(), 1);
+        assert_ne!(f1, f2, "the size is part of a frame's identity");
+        cache.put(f1, 0, vec![1.0, 2.0]);
+        assert_eq!(cache.get(&f1, 0).unwrap().as_slice(), &[1.0, 2.0]);
+        assert!(cache.get(&f1, 1).is_none() && cache.get(&f2, 0).is_none());
+        assert!(
+            cache.clone().get(&f1, 0).is_some(),
+            "clones share the store"
+        );
     }
 }

@@ -463,12 +463,8 @@ impl LlamaPolicy {
         image: usize,
         held: &mut Option<std::sync::Arc<Vec<f32>>>,
     ) -> Result<*mut f32> {
-        let key = self
-            .image_cache
-            .as_ref()
-            .zip(self.frame_hash.as_ref())
-            .map(|(cache, frame)| (cache, ImageEmbeddingCache::key(frame, image)));
-        if let Some(hit) = key.as_ref().and_then(|(cache, k)| cache.get(k)) {
+        let key = self.image_cache.as_ref().zip(self.frame_hash);
+        if let Some(hit) = key.and_then(|(cache, frame)| cache.get(&frame, image)) {
             // mtmd only reads the buffer it is handed (mtmd_helper_decode_image_chunk).
             let p = hit.as_ptr() as *mut f32;
             *held = Some(hit);
@@ -484,12 +480,16 @@ impl LlamaPolicy {
         self.image_encodes += 1;
         // SAFETY: after a successful encode mtmd's output holds n_tokens x n_embd_inp floats.
         let p = unsafe { sys::mtmd_get_output_embd(self.mtmd.0.as_ptr()) };
-        if let Some((cache, k)) = key {
+        if let Some((cache, frame)) = key {
             let n = unsafe {
                 sys::mtmd_input_chunk_get_n_tokens(c)
                     * sys::llama_model_n_embd_inp(self.model.0.as_ptr()) as usize
             };
-            cache.put(k, unsafe { std::slice::from_raw_parts(p, n) }.to_vec());
+            cache.put(
+                frame,
+                image,
+                unsafe { std::slice::from_raw_parts(p, n) }.to_vec(),
+            );
         }
         Ok(p)
     }

@@ -511,8 +511,8 @@ impl Baseline {
     }
 }
 
-/// Validation frames per batched pass.
-const EVAL_CHUNK: usize = 16;
+/// Held-out frames per batched pass (the fine-tune's validation and pretraining's evaluation).
+pub(crate) const EVAL_CHUNK: usize = 16;
 
 fn evaluate(
     lm: &LoadedModel,
