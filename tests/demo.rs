@@ -811,7 +811,7 @@ fn pages_open_in_a_browser(out: &Path) {
 
 /// `validate --sensitivity` on the untrained base under the trained contract: random weights
 /// decide on tiny logit margins, so an all-Q2_K file fails the gate and the search has to
-/// promote tensors to Q8_0 until it passes.
+/// promote tensors to Q8_0 until it passes. Swept by tensor, then by layer.
 fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
     let model = tmp.join("untrained-model");
     std::fs::create_dir_all(&model).unwrap();
@@ -824,41 +824,122 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
     let (m, data) = (model.to_str().unwrap(), demo.join("data/demo"));
     let f32_dir = tmp.join("untrained-f32");
     export_tb(m, &f32_dir, &["--quant", "f32"]);
-    let sens = tmp.join("sensitivity");
     let f32_text = f32_dir.join("tb-f32.gguf");
     let frames = ["--data", data.to_str().unwrap(), "--max-frames", "6"];
-    let mut args = vec![
-        "validate",
-        "--sensitivity",
-        "--reference",
-        m,
-        "--f32",
-        f32_text.to_str().unwrap(),
-        "--type",
-        "q2_k",
-        "--out",
-        sens.to_str().unwrap(),
+    let by_tensor = [
+        "blk.0.attn_k",
+        "blk.0.attn_output",
+        "blk.0.attn_q",
+        "blk.0.attn_v",
+        "blk.0.ffn_down",
+        "blk.0.ffn_gate",
+        "blk.0.ffn_up",
     ];
-    args.extend(frames);
-    let run = litevla(&args);
-    let stdout = String::from_utf8_lossy(&run.stdout);
-    assert_eq!(
-        run.status.code(),
-        Some(0),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&run.stderr)
+    let sweep = |group_by: &str, want: &[(&str, usize)]| {
+        let sens = tmp.join(format!("sensitivity-{group_by}"));
+        let mut args = vec![
+            "validate",
+            "--sensitivity",
+            "--reference",
+            m,
+            "--f32",
+            f32_text.to_str().unwrap(),
+            "--type",
+            "q2_k",
+            "--group-by",
+            group_by,
+            "--out",
+            sens.to_str().unwrap(),
+        ];
+        args.extend(frames);
+        let run = litevla(&args);
+        let stdout = String::from_utf8_lossy(&run.stdout);
+        assert_eq!(
+            run.status.code(),
+            Some(0),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let s = json(&sens.join("sensitivity.json"));
+        assert_eq!(s["group_by"], group_by);
+        let mut got: Vec<(String, usize)> = s["groups"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|g| {
+                let members = g["tensors"].as_array().unwrap();
+                (g["group"].as_str().unwrap().to_string(), members.len())
+            })
+            .collect();
+        got.sort();
+        let want: Vec<(String, usize)> = want.iter().map(|(g, n)| (g.to_string(), *n)).collect();
+        assert_eq!(got, want, "{group_by}");
+        check_promotions(&s, &sens, &stdout);
+        check_recommended_pair(tmp, m, &sens, &frames);
+        (sens, s)
+    };
+    // 2 text layers x 7 + embeddings + output, 2 vision layers x 6 + projector.
+    let mut tensors: Vec<(String, usize)> = Vec::new();
+    for layer in ["blk.0", "blk.1"] {
+        for t in by_tensor {
+            tensors.push((t.replace("blk.0", layer), 1));
+        }
+    }
+    for layer in ["v.blk.0", "v.blk.1"] {
+        for t in [
+            "attn_k", "attn_out", "attn_q", "attn_v", "ffn_down", "ffn_up",
+        ] {
+            tensors.push((format!("{layer}.{t}"), 1));
+        }
+    }
+    for t in ["mm.model.fc", "output", "token_embd"] {
+        tensors.push((t.into(), 1));
+    }
+    tensors.sort();
+    let want: Vec<(&str, usize)> = tensors.iter().map(|(g, n)| (g.as_str(), *n)).collect();
+    let (sens, s) = sweep("tensor", &want);
+    let bytes = |c: &serde_json::Value| {
+        c["text_bytes"].as_u64().unwrap() + c["mmproj_bytes"].as_u64().unwrap()
+    };
+    assert!(
+        bytes(&s["recommended"]) < bytes(&s["files"][1]),
+        "tensor by tensor the search ends below Q8_0"
     );
-    let s = json(&sens.join("sensitivity.json"));
+    let html = std::fs::read_to_string(sens.join("sensitivity.html")).unwrap();
+    assert!(html.contains("Tensors, most sensitive first"));
     for f in ["sensitivity_groups.png", "sensitivity_sizes.svg"] {
         assert!(sens.join(f).is_file(), "{f}");
     }
     if let Some(browser) = common::browser::chromium_or_skip() {
         let page = sens.join("sensitivity.html");
         common::browser::render_and_check(&browser, &page, &sens.join("sensitivity.png"), 2400);
-        assert!(std::fs::read_to_string(&page)
-            .unwrap()
-            .contains("class=\"verdict pass\""));
+        assert!(html.contains("class=\"verdict pass\""));
     }
+    let md = std::fs::read_to_string(sens.join("sensitivity.md")).unwrap();
+    assert!(
+        md.contains("**Recommended: top ") && md.contains("| all q2_k |"),
+        "{md}"
+    );
+    // By layer: each block's tensors together, the rest alone.
+    let (sens, _) = sweep(
+        "layer",
+        &[
+            ("blk.0", 7),
+            ("blk.1", 7),
+            ("mm.model.fc", 1),
+            ("output", 1),
+            ("token_embd", 1),
+            ("v.blk.0", 6),
+            ("v.blk.1", 6),
+        ],
+    );
+    let md = std::fs::read_to_string(sens.join("sensitivity.md")).unwrap();
+    assert!(md.contains("## Layers, most sensitive first"), "{md}");
+}
+
+/// The files judged, and the search's overrides: the top-ranked groups' tensors at q8_0, in
+/// rank order, over the q2_k base; one fewer group was tried and failed.
+fn check_promotions(s: &serde_json::Value, sens: &Path, stdout: &str) {
     let files = s["files"].as_array().unwrap();
     let names: Vec<&str> = files.iter().map(|f| f["name"].as_str().unwrap()).collect();
     assert_eq!(names, ["f32", "q8_0", "q4_k_m", "all q2_k"]);
@@ -870,8 +951,11 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
     assert_eq!(files[3]["pass"], false, "{stdout}");
     let rec = &s["recommended"];
     assert_eq!(rec["pass"], true);
-    assert!(bytes(rec) < bytes(&files[1]) && bytes(&files[1]) < bytes(&files[0]));
-    // The overrides promote the top-ranked tensors, in rank order, over the q2_k base.
+    // Whole layers at q8_0 can add up to the Q8_0 file itself.
+    assert!(
+        bytes(rec) <= bytes(&files[1]) && bytes(&files[1]) < bytes(&files[0]),
+        "{stdout}"
+    );
     let ov: Vec<&str> = rec["overrides"]
         .as_array()
         .unwrap()
@@ -882,18 +966,24 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
     assert_eq!(*last, ".*=q2_k");
     assert!(!promoted.is_empty());
     let groups = s["groups"].as_array().unwrap();
-    assert_eq!(
-        groups.len(),
-        29,
-        "2 text layers x 7 + embeddings + output, 2 vision layers x 6 + projector"
-    );
-    for (o, g) in promoted.iter().zip(groups) {
-        let t = g["tensor"].as_str().unwrap();
-        assert_eq!(*o, format!("^{}$=q8_0", regex::escape(t)));
-    }
-    // One fewer promoted tensor was tried and failed (the search's lower bound).
-    if promoted.len() > 1 {
-        let fewer = format!("top {} -> q8_0", promoted.len() - 1);
+    let ranked: Vec<String> = groups
+        .iter()
+        .flat_map(|g| g["tensors"].as_array().unwrap())
+        .map(|m| format!("^{}$=q8_0", regex::escape(m["tensor"].as_str().unwrap())))
+        .collect();
+    assert_eq!(promoted, &ranked[..promoted.len()]);
+    let k = groups
+        .iter()
+        .scan(0, |n, g| {
+            *n += g["tensors"].as_array().unwrap().len();
+            Some(*n)
+        })
+        .position(|n| n == promoted.len())
+        .expect("whole groups promoted")
+        + 1;
+    assert_eq!(rec["name"], format!("top {k} -> q8_0"));
+    if k > 1 {
+        let fewer = format!("top {} -> q8_0", k - 1);
         let tried = s["search"].as_array().unwrap();
         assert!(
             tried
@@ -903,31 +993,41 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
         );
     }
     // The written pair holds those types (read back with candle's GGUF reader).
-    let text = sens.join("tb-q4_k_m.gguf");
-    let mmproj = sens.join("mmproj-tb-q4_k_m.gguf");
     let mut checked = 0;
-    for f in [&text, &mmproj] {
-        for (name, (ty, _)) in litevla::export::tensor_types(f).unwrap() {
-            let Some(g) = groups.iter().find(|g| g["tensor"] == name.as_str()) else {
-                continue; // not a group of the sweep (norms, biases, ...)
+    for f in [
+        sens.join("tb-q4_k_m.gguf"),
+        sens.join("mmproj-tb-q4_k_m.gguf"),
+    ] {
+        for (name, (ty, _)) in litevla::export::tensor_types(&f).unwrap() {
+            let Some(m) = groups
+                .iter()
+                .flat_map(|g| g["tensors"].as_array().unwrap())
+                .find(|m| m["tensor"] == name.as_str())
+            else {
+                continue; // not swept (norms, biases, ...)
             };
             checked += 1;
             let exact = format!("^{}$=", regex::escape(&name));
             let want = if promoted.iter().any(|o| o.starts_with(&exact)) {
                 "q8_0"
             } else {
-                g["ggml_type"].as_str().unwrap()
+                m["ggml_type"].as_str().unwrap()
             };
             assert_eq!(type_name(ty), Some(want), "{name} in {}", f.display());
         }
     }
     assert_eq!(
         checked,
-        groups.len(),
+        ranked.len(),
         "every swept tensor is in the written pair"
     );
-    // The gate itself passes the recommended pair on the same frames.
-    let report = tmp.join("report-mixed");
+}
+
+/// The gate passes the recommended pair on the same frames, and one export command with the
+/// overrides file reproduces the pair byte for byte.
+fn check_recommended_pair(tmp: &Path, m: &str, sens: &Path, frames: &[&str]) {
+    let text = sens.join("tb-q4_k_m.gguf");
+    let report = sens.join("report-mixed");
     let mut args = vec![
         "validate",
         "--reference",
@@ -945,8 +1045,8 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
         "{}",
         String::from_utf8_lossy(&v.stdout)
     );
-    // One export command with the overrides file reproduces the pair byte for byte.
     let repro = tmp.join("repro");
+    let _ = std::fs::remove_dir_all(&repro);
     let overrides = sens.join("overrides.txt");
     export_tb(
         m,
@@ -966,9 +1066,4 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
             "{f} differs from the sweep's"
         );
     }
-    let md = std::fs::read_to_string(sens.join("sensitivity.md")).unwrap();
-    assert!(
-        md.contains("**Recommended: top ") && md.contains("| all q2_k |"),
-        "{md}"
-    );
 }

@@ -199,20 +199,27 @@ fn a_shared_image_cache_encodes_each_frame_once_across_policies_with_the_same_lo
         image_embeddings: Some(ImageEmbeddingCache::new()),
         ..exact()
     };
+    // The cache goes by the mmproj's bytes: a copy elsewhere shares its entries.
+    let tmp = tempfile::tempdir().unwrap();
+    let copy = tmp.path().join("copy.gguf");
+    std::fs::copy(&mmproj, &copy).unwrap();
     let mut plain = LlamaPolicy::open(gguf, &mmproj, None, &exact()).unwrap();
     let mut first = LlamaPolicy::open(gguf, &mmproj, None, &cached).unwrap();
     let mut second = LlamaPolicy::open(gguf, &mmproj, None, &cached).unwrap();
+    let mut third = LlamaPolicy::open(gguf, &copy, None, &cached).unwrap();
     for frame in &frames() {
         for instruction in INSTRUCTIONS {
             let want = plain.prompt_logits(frame, instruction).unwrap();
             assert_eq!(first.prompt_logits(frame, instruction).unwrap(), want);
             assert_eq!(second.prompt_logits(frame, instruction).unwrap(), want);
+            assert_eq!(third.prompt_logits(frame, instruction).unwrap(), want);
         }
     }
     let n = frames().len() as u64;
     assert_eq!(plain.image_encodes(), n * INSTRUCTIONS.len() as u64);
     assert_eq!(first.image_encodes(), n, "one encode per frame");
     assert_eq!(second.image_encodes(), 0, "every frame from the cache");
+    assert_eq!(third.image_encodes(), 0, "the same bytes at another path");
 }
 
 #[test]

@@ -4,6 +4,7 @@
 use super::policy_args::EngineArgs;
 use crate::data::{Dataset, Split};
 use crate::runtime::PolicySpec;
+use crate::validate::sensitivity::GroupBy;
 use crate::validate::{
     frames, release_record, validate, write_report, Judged, Report, Specs, Thresholds, ValFrame,
 };
@@ -43,6 +44,10 @@ pub struct ValidateArgs {
     /// promotions start from (q2_k, q4_k, ...); default: its type in llama.cpp's Q4_K_M mix.
     #[arg(long = "type", requires = "sensitivity")]
     pub group_type: Option<String>,
+    /// With `--sensitivity`: quantize one tensor at a time, or one layer's tensors together
+    /// (a sixth of the passes on SmolVLM-256M: 45 groups instead of 285).
+    #[arg(long, value_enum, default_value = "tensor", requires = "sensitivity")]
+    pub group_by: GroupBy,
     /// Skip stage attribution even when an F32 GGUF is beside the candidate.
     #[arg(long)]
     pub no_f32: bool,

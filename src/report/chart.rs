@@ -701,15 +701,22 @@ pub fn bars(b: &Bars) -> Result<String> {
                 .draw(),
             t
         )?;
-        let rects = b.values.iter().enumerate().map(|(i, &v)| {
-            let row = (n - 1 - i as i32) as f64;
-            let mut r = Rectangle::new(
-                [(x.0.max(0.0).min(v), row - 0.5), (v, row + 0.5)],
-                PALETTE[0].mix(0.85).filled(),
-            );
-            r.set_margin(3, 3, 0, 0);
-            r
-        });
+        // A zero bar is no rectangle: resvg warns on every zero-width one.
+        let base = |v: f64| x.0.max(0.0).min(v);
+        let rects = b
+            .values
+            .iter()
+            .enumerate()
+            .filter(|(_, &v)| v != base(v))
+            .map(|(i, &v)| {
+                let row = (n - 1 - i as i32) as f64;
+                let mut r = Rectangle::new(
+                    [(base(v), row - 0.5), (v, row + 0.5)],
+                    PALETTE[0].mix(0.85).filled(),
+                );
+                r.set_margin(3, 3, 0, 0);
+                r
+            });
         drawn!(chart.draw_series(rects), t)?;
         if let Some((_, v)) = &b.threshold {
             drawn!(
@@ -1182,12 +1189,20 @@ mod tests {
         let b = Bars {
             title: "groups".into(),
             x: Axis::new("disagreement (%)"),
-            labels: vec!["blk.0.attn_q".into(), "blk.1.ffn_up".into()],
-            values: vec![4.0, 1.0],
+            labels: vec!["blk.0.attn_q".into(), "blk.1.ffn_up".into(), "blk.1".into()],
+            values: vec![4.0, 1.0, 0.0],
             threshold: Some(("gate 2.0 %".into(), 2.0)),
         };
-        let t = texts(&bars(&b).unwrap());
+        let svg = bars(&b).unwrap();
+        let t = texts(&svg);
         assert!(t.iter().any(|s| s == "blk.0.attn_q") && t.iter().any(|s| s == "gate 2.0 %"));
+        assert!(t.iter().any(|s| s == "blk.1"), "a zero bar keeps its label");
+        let drawn = svg
+            .split("<rect")
+            .skip(1)
+            .filter(|r| r.contains("opacity=\"0.85\""))
+            .count();
+        assert_eq!(drawn, 2, "one rectangle per non-zero bar");
     }
 
     #[test]

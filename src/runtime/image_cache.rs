@@ -1,25 +1,27 @@
-//! Image embeddings kept across llama.cpp policies that share one mmproj file. The sensitivity
-//! sweep opens one policy per text tensor, each on the same F32 mmproj and the same frames, so
-//! every frame's vision encode (on the 256M most of a frame: 1822 of 2278 ms in docs/runtime.md's
-//! Q4_K_M bench) would be repeated with the same inputs and the same result. Never used where
-//! encodes are timed.
+//! Image embeddings kept across llama.cpp policies. The sensitivity sweep opens one policy per
+//! tensor group, most of them on the same mmproj bytes and all on the same frames, so every
+//! frame's vision encode (on the 256M most of a frame: 1822 of 2278 ms in docs/runtime.md's
+//! Q4_K_M bench) would be repeated with the same inputs and the same result. Entries are keyed
+//! by the mmproj file's content, not its path, so a file rewritten in place (the search's
+//! `mmproj-promoted.gguf`) is never served another file's embeddings, and two files with the
+//! same bytes share them. Never used where encodes are timed.
 
 use crate::{Error, Result};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 
-/// Embeddings by (frame pixels, image chunk), for the one mmproj file it is bound to. Clones
-/// share the store.
+/// Embeddings by (mmproj content, frame pixels, image chunk). Clones share the store.
 #[derive(Clone, Default)]
 pub struct ImageEmbeddingCache(Arc<Mutex<Store>>);
 
+/// (mmproj file hash, frame hash, image chunk of the frame).
+type Key = ([u8; 32], [u8; 32], usize);
+
 #[derive(Default)]
 struct Store {
-    mmproj: Option<PathBuf>,
-    /// By (frame hash, image chunk of the frame).
-    embeddings: HashMap<([u8; 32], usize), Arc<Vec<f32>>>,
+    embeddings: HashMap<Key, Arc<Vec<f32>>>,
 }
 
 impl ImageEmbeddingCache {
@@ -31,25 +33,12 @@ impl ImageEmbeddingCache {
         self.0.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Ties the cache to `mmproj` on first use; another file is refused, since its embeddings
-    /// differ.
-    pub(crate) fn bind(&self, mmproj: &Path) -> Result<()> {
-        let path = mmproj
-            .canonicalize()
-            .unwrap_or_else(|_| mmproj.to_path_buf());
-        let mut s = self.store();
-        match &s.mmproj {
-            None => s.mmproj = Some(path),
-            Some(bound) if *bound == path => {}
-            Some(bound) => {
-                return Err(Error::Invalid(format!(
-                    "an image-embedding cache made for {} cannot serve {}",
-                    bound.display(),
-                    mmproj.display()
-                )))
-            }
-        }
-        Ok(())
+    /// The mmproj's identity: SHA-256 of its bytes, read when a policy opens.
+    pub(crate) fn mmproj_hash(mmproj: &Path) -> Result<[u8; 32]> {
+        let mut f = std::fs::File::open(mmproj).map_err(|e| Error::io(mmproj, e))?;
+        let mut h = Sha256::new();
+        std::io::copy(&mut f, &mut h).map_err(|e| Error::io(mmproj, e))?;
+        Ok(h.finalize().into())
     }
 
     /// The frame's identity: its size and pixels.
@@ -61,14 +50,12 @@ impl ImageEmbeddingCache {
         h.finalize().into()
     }
 
-    pub(crate) fn get(&self, frame: &[u8; 32], chunk: usize) -> Option<Arc<Vec<f32>>> {
-        self.store().embeddings.get(&(*frame, chunk)).cloned()
+    pub(crate) fn get(&self, key: &Key) -> Option<Arc<Vec<f32>>> {
+        self.store().embeddings.get(key).cloned()
     }
 
-    pub(crate) fn put(&self, frame: [u8; 32], chunk: usize, embedding: Vec<f32>) {
-        self.store()
-            .embeddings
-            .insert((frame, chunk), Arc::new(embedding));
+    pub(crate) fn put(&self, key: Key, embedding: Vec<f32>) {
+        self.store().embeddings.insert(key, Arc::new(embedding));
     }
 }
 
@@ -90,25 +77,40 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_cache_serves_one_mmproj_only_and_holds_each_frame_and_chunk_apart() {
+    fn entries_are_kept_apart_by_mmproj_bytes_frame_and_chunk() {
         let dir = tempfile::tempdir().unwrap();
-        let (a, b) = (dir.path().join("a.gguf"), dir.path().join("b.gguf"));
+        let (a, b, c) = (
+            dir.path().join("a.gguf"),
+            dir.path().join("b.gguf"),
+            dir.path().join("c.gguf"),
+        );
         std::fs::write(&a, b"a").unwrap();
         std::fs::write(&b, b"b").unwrap();
-        let cache = ImageEmbeddingCache::new();
-        cache.bind(&a).unwrap();
-        cache.bind(&dir.path().join(".").join("a.gguf")).unwrap();
-        let err = cache.bind(&b).unwrap_err().to_string();
-        assert!(err.contains("b.gguf"), "{err}");
+        std::fs::write(&c, b"a").unwrap();
+        let ha = ImageEmbeddingCache::mmproj_hash(&a).unwrap();
+        assert_eq!(
+            ha,
+            ImageEmbeddingCache::mmproj_hash(&c).unwrap(),
+            "same bytes"
+        );
+        let hb = ImageEmbeddingCache::mmproj_hash(&b).unwrap();
+        assert_ne!(ha, hb);
+        let err = ImageEmbeddingCache::mmproj_hash(&dir.path().join("none.gguf"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("none.gguf"), "{err}");
 
+        let cache = ImageEmbeddingCache::new();
         let f1 = ImageEmbeddingCache::frame_hash(&image::RgbImage::new(4, 4));
         let f2 = ImageEmbeddingCache::frame_hash(&image::RgbImage::new(4, 5));
         assert_ne!(f1, f2, "the size is part of a frame's identity");
-        cache.put(f1, 0, vec![1.0, 2.0]);
-        assert_eq!(cache.get(&f1, 0).unwrap().as_slice(), &[1.0, 2.0]);
-        assert!(cache.get(&f1, 1).is_none() && cache.get(&f2, 0).is_none());
+        cache.put((ha, f1, 0), vec![1.0, 2.0]);
+        assert_eq!(cache.get(&(ha, f1, 0)).unwrap().as_slice(), &[1.0, 2.0]);
+        for other in [(ha, f1, 1), (ha, f2, 0), (hb, f1, 0)] {
+            assert!(cache.get(&other).is_none(), "{other:?}");
+        }
         assert!(
-            cache.clone().get(&f1, 0).is_some(),
+            cache.clone().get(&(ha, f1, 0)).is_some(),
             "clones share the store"
         );
     }

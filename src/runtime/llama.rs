@@ -163,7 +163,8 @@ pub struct LlamaPolicy {
     reuse_tile_embedding: bool,
     /// Vision encodes run so far: shows whether the tile embedding was reused.
     image_encodes: u64,
-    image_cache: Option<ImageEmbeddingCache>,
+    /// The shared cache and this policy's mmproj hash (its part of every key).
+    image_cache: Option<(ImageEmbeddingCache, [u8; 32])>,
     /// The current frame's pixel hash, when there is a cache to look it up in.
     frame_hash: Option<[u8; 32]>,
     text_path: PathBuf,
@@ -270,13 +271,13 @@ impl LlamaPolicy {
             max_new_tokens,
             reuse_tile_embedding: opts.reuse_tile_embedding,
             image_encodes: 0,
-            image_cache: opts.image_embeddings.clone(),
+            image_cache: match &opts.image_embeddings {
+                Some(cache) => Some((cache.clone(), ImageEmbeddingCache::mmproj_hash(mmproj)?)),
+                None => None,
+            },
             frame_hash: None,
             text_path: text.to_path_buf(),
         };
-        if let Some(cache) = &me.image_cache {
-            cache.bind(mmproj)?;
-        }
         // mtmd does not expose the tile size; any size gives the same 1x1 layout.
         let probe = crate::policy::probe_frame(64);
         let (chunks, _) = me.tokenize(&probe, "")?;
@@ -463,8 +464,12 @@ impl LlamaPolicy {
         image: usize,
         held: &mut Option<std::sync::Arc<Vec<f32>>>,
     ) -> Result<*mut f32> {
-        let key = self.image_cache.as_ref().zip(self.frame_hash);
-        if let Some(hit) = key.and_then(|(cache, frame)| cache.get(&frame, image)) {
+        let key = self
+            .image_cache
+            .as_ref()
+            .zip(self.frame_hash)
+            .map(|((cache, mmproj), frame)| (cache, (*mmproj, frame, image)));
+        if let Some(hit) = key.as_ref().and_then(|(cache, k)| cache.get(k)) {
             // mtmd only reads the buffer it is handed (mtmd_helper_decode_image_chunk).
             let p = hit.as_ptr() as *mut f32;
             *held = Some(hit);
@@ -480,16 +485,12 @@ impl LlamaPolicy {
         self.image_encodes += 1;
         // SAFETY: after a successful encode mtmd's output holds n_tokens x n_embd_inp floats.
         let p = unsafe { sys::mtmd_get_output_embd(self.mtmd.0.as_ptr()) };
-        if let Some((cache, frame)) = key {
+        if let Some((cache, k)) = key {
             let n = unsafe {
                 sys::mtmd_input_chunk_get_n_tokens(c)
                     * sys::llama_model_n_embd_inp(self.model.0.as_ptr()) as usize
             };
-            cache.put(
-                frame,
-                image,
-                unsafe { std::slice::from_raw_parts(p, n) }.to_vec(),
-            );
+            cache.put(k, unsafe { std::slice::from_raw_parts(p, n) }.to_vec());
         }
         Ok(p)
     }

@@ -47,8 +47,9 @@ pub struct EngineOptions {
     /// With a 1x1 tile grid, encode the frame once and feed the embedding to both image chunks
     /// (tile and overview are the same pixels). Off only to prove the outputs identical.
     pub reuse_tile_embedding: bool,
-    /// Image embeddings shared with other policies on the same mmproj file and frames, so each
-    /// frame is encoded once across them (the sensitivity sweep); `None`: encode every frame.
+    /// Image embeddings shared with other policies, keyed by the mmproj's bytes and the frame,
+    /// so each frame is encoded once per distinct mmproj across them (the sensitivity sweep);
+    /// `None`: encode every frame.
     pub image_embeddings: Option<ImageEmbeddingCache>,
 }
 

@@ -35,10 +35,56 @@ pub struct SensitivityOptions {
     /// Every tensor's type in the sweep and in the base the promotions start from (a
     /// `--tensor-type` name). None: what llama.cpp's Q4_K_M mixture gives each tensor.
     pub group_type: Option<String>,
+    pub group_by: GroupBy,
     pub thresholds: Thresholds,
     pub engine: EngineOptions,
     /// Report folder; the recommended pair is written here too.
     pub out: PathBuf,
+}
+
+/// What the sweep quantizes at a time: one tensor (285 groups on SmolVLM-256M, one quantized
+/// file and one pass over the frames each), or one layer's tensors together (45 there), which
+/// ranks layers instead of tensors for a sixth of the cost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum GroupBy {
+    #[default]
+    Tensor,
+    Layer,
+}
+
+impl GroupBy {
+    /// The group a tensor belongs to: itself without `.weight`, or with `Layer` its block
+    /// (`blk.3`, `v.blk.0`); tensors outside the blocks (embeddings, output, projector) are
+    /// groups of their own either way.
+    pub fn key(self, tensor: &str) -> String {
+        let stem = tensor.strip_suffix(".weight").unwrap_or(tensor);
+        if self == GroupBy::Layer {
+            let parts: Vec<&str> = stem.split('.').collect();
+            if let Some(i) = parts.iter().position(|p| *p == "blk") {
+                if parts.len() > i + 2 && parts[i + 1].parse::<usize>().is_ok() {
+                    return parts[..i + 2].join(".");
+                }
+            }
+        }
+        stem.to_string()
+    }
+
+    /// The groups, for titles: "tensors" or "layers".
+    pub fn plural(self) -> &'static str {
+        match self {
+            GroupBy::Tensor => "tensors",
+            GroupBy::Layer => "layers",
+        }
+    }
+
+    /// The heading of the ranked table.
+    fn heading(self) -> &'static str {
+        match self {
+            GroupBy::Tensor => "Tensors, most sensitive first",
+            GroupBy::Layer => "Layers, most sensitive first",
+        }
+    }
 }
 
 /// Which file of the pair a tensor lives in.
@@ -61,18 +107,45 @@ pub struct Moved {
     pub refusals: usize,
 }
 
-/// One tensor quantized alone.
+/// One tensor of a group, at its type in the sweep (the base file's type for it, after
+/// llama.cpp's shape fallbacks).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Member {
+    pub tensor: String,
+    pub ggml_type: String,
+}
+
+/// One tensor, or one layer's tensors, quantized alone.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Group {
-    /// The tensor's GGUF name without `.weight` (`blk.3.attn_v`, `v.blk.0.ffn_down`, `mm.model.fc`).
+    /// The tensor's GGUF name without `.weight` (`blk.3.attn_v`, `v.blk.0.ffn_down`,
+    /// `mm.model.fc`), or the layer's (`blk.3`, `v.blk.0`).
     pub group: String,
-    pub tensor: String,
     pub part: Part,
-    /// Its type in the sweep (the base file's type for it, after llama.cpp's shape fallbacks).
-    pub ggml_type: String,
+    /// In the source file's order; one with `--group-by tensor`.
+    pub tensors: Vec<Member>,
     /// Bytes its file shrinks by against F32.
     pub bytes_saved: u64,
     pub moved: Moved,
+}
+
+impl Group {
+    /// `q4_k`, or for a mixed layer each type with its count (`q5_0 x5, q6_k x2`).
+    pub fn types(&self) -> String {
+        let mut counts: Vec<(&str, usize)> = Vec::new();
+        for m in &self.tensors {
+            match counts.iter_mut().find(|(t, _)| *t == m.ggml_type) {
+                Some((_, n)) => *n += 1,
+                None => counts.push((&m.ggml_type, 1)),
+            }
+        }
+        if let [(t, _)] = counts[..] {
+            return t.to_string();
+        }
+        counts.sort();
+        let parts: Vec<String> = counts.iter().map(|(t, n)| format!("{t} x{n}")).collect();
+        parts.join(", ")
+    }
 }
 
 /// One GGUF pair judged against the reference.
@@ -106,6 +179,7 @@ pub struct Sensitivity {
     pub thresholds: Thresholds,
     /// `q4_k_m` (each tensor's type in llama.cpp's Q4_K_M mixture) or the `--type` asked.
     pub group_type: String,
+    pub group_by: GroupBy,
     /// Most sensitive first: disagreement, then mean distance in codec steps, then the
     /// smaller tensor (the cheaper promotion).
     pub groups: Vec<Group>,
@@ -128,9 +202,10 @@ struct Judge<'a> {
     contract: ActionContract,
     codec: Box<dyn ActionCodec + Send + Sync>,
     opts: &'a SensitivityOptions,
-    /// The F32 mmproj's embeddings of the frames: every candidate that keeps that file (the
-    /// text groups, most of the sweep) reuses them instead of encoding each frame again.
-    f32_images: ImageEmbeddingCache,
+    /// The frames' image embeddings by mmproj bytes: every candidate whose mmproj another
+    /// already used (the text groups keep the F32 file; a search file that promotes only text
+    /// tensors writes the base's mmproj again) reuses them instead of encoding each frame anew.
+    images: ImageEmbeddingCache,
 }
 
 impl<'a> Judge<'a> {
@@ -152,7 +227,7 @@ impl<'a> Judge<'a> {
             contract,
             codec,
             opts,
-            f32_images: ImageEmbeddingCache::new(),
+            images: ImageEmbeddingCache::new(),
         })
     }
 
@@ -161,7 +236,7 @@ impl<'a> Judge<'a> {
             model: text.display().to_string(),
             mmproj: Some(mmproj.to_path_buf()),
             engine: EngineOptions {
-                image_embeddings: (mmproj == self.opts.f32_mmproj).then(|| self.f32_images.clone()),
+                image_embeddings: Some(self.images.clone()),
                 ..self.opts.engine.clone()
             },
             ..Default::default()
@@ -319,8 +394,9 @@ fn sweep(
     };
     let base = files.last().expect("base").clone();
 
-    // The groups: every tensor the quantizer may change, at its type in the base file.
-    let mut groups = Vec::new();
+    // The groups: every tensor the quantizer may change, at its type in the base file, alone
+    // or with the rest of its layer.
+    let mut groups: Vec<(Part, String, Vec<Member>)> = Vec::new();
     for part in [Part::Text, Part::Mmproj] {
         let base_file = match part {
             Part::Text => work.join(format!("{base_stem}.gguf")),
@@ -333,30 +409,35 @@ fn sweep(
                 name: name.clone(),
                 msg: "missing from the quantized file".into(),
             })?;
-            if quantizable(&name, ndims) && *ty != GgmlDType::F32 {
-                groups.push((part, name, *ty));
+            if !quantizable(&name, ndims) || *ty == GgmlDType::F32 {
+                continue;
+            }
+            let ggml_type = type_name(*ty).ok_or_else(|| Error::Tensor {
+                path: base_file.display().to_string(),
+                name: name.clone(),
+                msg: format!("type {ty:?} in the base file has no --tensor-type name"),
+            })?;
+            let key = opts.group_by.key(&name);
+            let member = Member {
+                tensor: name,
+                ggml_type: ggml_type.into(),
+            };
+            match groups.iter_mut().find(|(p, k, _)| *p == part && *k == key) {
+                Some((_, _, members)) => members.push(member),
+                None => groups.push((part, key, vec![member])),
             }
         }
     }
-    let base_types = groups.clone();
     bar.set_length(groups.len() as u64);
     bar.set_position(0);
     let mut rows = Vec::new();
-    for (part, tensor, ty) in groups {
-        let group = tensor
-            .strip_suffix(".weight")
-            .unwrap_or(&tensor)
-            .to_string();
+    for (part, group, tensors) in groups {
         bar.set_message(group.clone());
-        let ty_name = type_name(ty).ok_or_else(|| Error::Tensor {
-            path: src(part).display().to_string(),
-            name: tensor.clone(),
-            msg: format!("type {ty:?} in the base file has no --tensor-type name"),
-        })?;
-        let ov = vec![
-            TensorOverride::exact(&tensor, ty_name)?,
-            ".*=f32".parse::<TensorOverride>()?,
-        ];
+        let mut ov = tensors
+            .iter()
+            .map(|m| TensorOverride::exact(&m.tensor, &m.ggml_type))
+            .collect::<Result<Vec<_>>>()?;
+        ov.push(".*=f32".parse()?);
         let one = work.join(format!(
             "group-{}",
             src(part).file_name().unwrap_or_default().to_string_lossy()
@@ -371,9 +452,8 @@ fn sweep(
         let _ = std::fs::remove_file(&one);
         rows.push(Group {
             group,
-            tensor,
             part,
-            ggml_type: ty_name.into(),
+            tensors,
             bytes_saved,
             moved,
         });
@@ -381,16 +461,20 @@ fn sweep(
     }
     rank(&mut rows);
 
-    // Promotions: the most sensitive tensors to q8_0 (those below it), then, if all of them at
-    // q8_0 still fail, to f16 on top of that. The Q4_K_M mixture picks attn_v and ffn_down
-    // types by counting the tensors of that kind it decides itself, so an override on one
-    // shifts the others; pinning those at their base type keeps the rest of the file as it was.
-    let pins: Vec<&(Part, String, GgmlDType)> = base_types
+    // Promotions: the most sensitive groups' tensors to q8_0 (those below it), then, if all of
+    // them at q8_0 still fail, to f16 on top of that. The Q4_K_M mixture picks attn_v and
+    // ffn_down types by counting the tensors of that kind it decides itself, so an override on
+    // one shifts the others; pinning those at their base type keeps the rest of the file as it
+    // was.
+    let pins: Vec<&Member> = rows
         .iter()
-        .filter(|(_, n, _)| {
-            base_overrides.is_empty() && (n.contains("attn_v.") || n.contains("ffn_down."))
+        .flat_map(|g| &g.tensors)
+        .filter(|m| {
+            base_overrides.is_empty()
+                && (m.tensor.contains("attn_v.") || m.tensor.contains("ffn_down."))
         })
         .collect();
+    let bits = |ty: &str| parse_type(ty).map(bits_per_weight).unwrap_or(0.0);
     let mut search = Vec::new();
     let mut recommended = base.pass.then(|| base.clone());
     let mut fixed: Vec<&Group> = Vec::new();
@@ -398,59 +482,57 @@ fn sweep(
         if recommended.is_some() {
             break;
         }
-        let bits = bits_per_weight(parse_type(target)?);
+        let target_bits = bits(target);
         let ladder: Vec<&Group> = rows
             .iter()
-            .filter(|g| parse_type(&g.ggml_type).map(bits_per_weight).unwrap_or(0.0) < bits)
+            .filter(|g| g.tensors.iter().any(|m| bits(&m.ggml_type) < target_bits))
             .collect();
-        // The top `k` at `target`, the tensors an earlier ladder promoted at its type, the
-        // pins, the base.
-        let config = |k: usize| -> Result<Vec<TensorOverride>> {
-            let promoted = &ladder[..k];
+        // The top `k` groups' tensors below `target` at `target`, the tensors an earlier
+        // ladder promoted at its type, the pins, the base; and the names of the tensors moved
+        // off their base type.
+        let config = |k: usize| -> Result<(Vec<TensorOverride>, Vec<&str>)> {
             let mut ov = Vec::new();
-            for g in promoted {
-                ov.push(TensorOverride::exact(&g.tensor, target)?);
-            }
-            for g in fixed
+            let mut moved: Vec<&str> = Vec::new();
+            let promotions = ladder[..k]
                 .iter()
-                .filter(|g| !promoted.iter().any(|p| p.tensor == g.tensor))
-            {
-                ov.push(TensorOverride::exact(&g.tensor, "q8_0")?);
+                .map(|g| (g, target))
+                .chain(fixed.iter().map(|g| (g, "q8_0")));
+            for (g, to) in promotions {
+                for m in &g.tensors {
+                    if bits(&m.ggml_type) < bits(to) && !moved.contains(&m.tensor.as_str()) {
+                        ov.push(TensorOverride::exact(&m.tensor, to)?);
+                        moved.push(&m.tensor);
+                    }
+                }
             }
-            let moved = |n: &str| promoted.iter().chain(&fixed).any(|g| g.tensor == n);
-            for (_, n, ty) in pins.iter().filter(|(_, n, _)| !moved(n)) {
-                ov.push(TensorOverride::exact(
-                    n,
-                    type_name(*ty).expect("a base type"),
-                )?);
+            for m in pins.iter().filter(|m| !moved.contains(&m.tensor.as_str())) {
+                ov.push(TensorOverride::exact(&m.tensor, &m.ggml_type)?);
             }
             ov.extend(base_overrides.iter().cloned());
-            Ok(ov)
+            Ok((ov, moved))
         };
         let found = smallest_passing(ladder.len(), |k| {
             let name = format!("top {k} -> {target}");
             bar.set_message(name.clone());
-            let ov = config(k)?;
+            let (ov, moved) = config(k)?;
             let (t, m) = make("promoted", q4km, &ov)?;
             // Everything not promoted must keep its base type.
-            let promoted: Vec<&str> = ladder[..k]
-                .iter()
-                .chain(&fixed)
-                .map(|g| g.tensor.as_str())
-                .collect();
             for (part, file) in [(Part::Text, &t), (Part::Mmproj, &m)] {
                 let got = tensor_types(file)?;
-                for (_, n, ty) in base_types
+                for m in rows
                     .iter()
-                    .filter(|(p, n, _)| *p == part && !promoted.contains(&n.as_str()))
+                    .filter(|g| g.part == part)
+                    .flat_map(|g| &g.tensors)
+                    .filter(|m| !moved.contains(&m.tensor.as_str()))
                 {
-                    if got.get(n).map(|g| g.0) != Some(*ty) {
+                    let ty = got.get(&m.tensor).and_then(|g| type_name(g.0));
+                    if ty != Some(m.ggml_type.as_str()) {
                         return Err(Error::Tensor {
                             path: file.display().to_string(),
-                            name: n.clone(),
+                            name: m.tensor.clone(),
                             msg: format!(
-                                "{:?} after promoting {promoted:?}, {ty:?} in the base (llama.cpp's mixture shifted)",
-                                got.get(n).map(|g| g.0)
+                                "{ty:?} after promoting {moved:?}, {} in the base (llama.cpp's mixture shifted)",
+                                m.ggml_type
                             ),
                         });
                     }
@@ -496,6 +578,7 @@ fn sweep(
         frames: frames.len(),
         thresholds: opts.thresholds.clone(),
         group_type: opts.group_type.clone().unwrap_or_else(|| "q4_k_m".into()),
+        group_by: opts.group_by,
         groups: rows,
         files,
         search,
@@ -571,8 +654,9 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
     let gate = (format!("gate {gate_pct:.1} %"), gate_pct);
     let bars = chart::bars(&Bars {
         title: format!(
-            "the {} most sensitive tensors, each alone at its {} type",
+            "the {} most sensitive {}, each alone at its {} type",
             top.len(),
+            s.group_by.plural(),
             s.group_type
         ),
         x: Axis::new("frames acting differently from the reference (%)"),
@@ -581,8 +665,12 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
         threshold: Some(gate.clone()),
     })?;
     write_chart(&dir.join("sensitivity_groups.svg"), &bars)?;
-    page.section("Tensors, most sensitive first");
-    page.chart(&bars, "Each tensor quantized alone, everything else F32.");
+    let plural = s.group_by.plural();
+    page.section(s.group_by.heading());
+    page.chart(
+        &bars,
+        &format!("Each of the {plural} quantized alone, everything else F32."),
+    );
     let candidates: Vec<&Candidate> = s.files.iter().chain(&s.search).collect();
     let point = |c: &&Candidate| (mib(c.bytes()), 100.0 * c.moved.disagreement);
     let sizes = chart::line_chart(&LineChart {
@@ -650,14 +738,14 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
             vec![
                 (i + 1).to_string(),
                 g.group.clone(),
-                g.ggml_type.clone(),
+                g.types(),
                 g.bytes_saved.to_string(),
                 format!("{:.1} %", 100.0 * g.moved.disagreement),
                 format!("{:.3}", g.moved.mean_bins),
             ]
         })
         .collect();
-    page.section("Every tensor");
+    page.section(&format!("Every one of the {plural}"));
     page.table(
         &[
             "rank",
@@ -751,7 +839,11 @@ fn markdown(s: &Sensitivity, dir: &Path) -> String {
         candidate_row(&mut out, c);
     }
     if !s.search.is_empty() {
-        out.push_str("\n## Promotion search\n\nThe most sensitive tensors first; doubling, then bisection.\n\n");
+        let _ = write!(
+            out,
+            "\n## Promotion search\n\nThe most sensitive {} first; doubling, then bisection.\n\n",
+            s.group_by.plural()
+        );
         out.push_str(CANDIDATE_HEADER);
         for c in &s.search {
             candidate_row(&mut out, c);
@@ -759,7 +851,8 @@ fn markdown(s: &Sensitivity, dir: &Path) -> String {
     }
     let _ = writeln!(
         out,
-        "\n## Tensors, most sensitive first\n\nEach quantized alone to its type in the {} base, everything else F32.\n\n| rank | group | file | type | bytes saved | disagreement | p99 linear_x (m/s) | p99 angular_z (rad/s) | mean steps |\n|---|---|---|---|---|---|---|---|---|",
+        "\n## {}\n\nEach quantized alone to its type in the {} base, everything else F32.\n\n| rank | group | file | type | bytes saved | disagreement | p99 linear_x (m/s) | p99 angular_z (rad/s) | mean steps |\n|---|---|---|---|---|---|---|---|---|",
+        s.group_by.heading(),
         s.group_type
     );
     for (i, g) in s.groups.iter().enumerate() {
@@ -772,7 +865,7 @@ fn markdown(s: &Sensitivity, dir: &Path) -> String {
                 Part::Text => "text",
                 Part::Mmproj => "mmproj",
             },
-            g.ggml_type,
+            g.types(),
             g.bytes_saved,
             100.0 * g.moved.disagreement,
             g.moved.p99_abs[0],
@@ -790,9 +883,11 @@ mod tests {
     fn group(name: &str, disagreement: f64, mean_bins: f64, bytes_saved: u64) -> Group {
         Group {
             group: name.into(),
-            tensor: format!("{name}.weight"),
             part: Part::Text,
-            ggml_type: "q4_k".into(),
+            tensors: vec![Member {
+                tensor: format!("{name}.weight"),
+                ggml_type: "q4_k".into(),
+            }],
             bytes_saved,
             moved: Moved {
                 disagreement,
@@ -801,6 +896,31 @@ mod tests {
                 refusals: 0,
             },
         }
+    }
+
+    #[test]
+    fn a_layer_groups_its_blocks_tensors_and_leaves_the_rest_alone() {
+        for (tensor, alone, layer) in [
+            ("blk.3.attn_v.weight", "blk.3.attn_v", "blk.3"),
+            ("v.blk.11.ffn_down.weight", "v.blk.11.ffn_down", "v.blk.11"),
+            ("token_embd.weight", "token_embd", "token_embd"),
+            ("output.weight", "output", "output"),
+            ("mm.model.fc.weight", "mm.model.fc", "mm.model.fc"),
+            ("blk.x.attn_q.weight", "blk.x.attn_q", "blk.x.attn_q"),
+            ("blk.7", "blk.7", "blk.7"),
+        ] {
+            assert_eq!(GroupBy::Tensor.key(tensor), alone, "{tensor}");
+            assert_eq!(GroupBy::Layer.key(tensor), layer, "{tensor}");
+        }
+        let mut g = group("blk.0", 0.0, 0.0, 1);
+        assert_eq!(g.types(), "q4_k");
+        for ty in ["q6_k", "q4_k", "q6_k"] {
+            g.tensors.push(Member {
+                tensor: "t".into(),
+                ggml_type: ty.into(),
+            });
+        }
+        assert_eq!(g.types(), "q4_k x2, q6_k x2");
     }
 
     #[test]

@@ -63,6 +63,7 @@ fn sweep(a: &ValidateArgs, t: Thresholds, split: Split, out: &Path) -> anyhow::R
         f32_text,
         f32_mmproj,
         group_type: a.group_type.clone(),
+        group_by: a.group_by,
         thresholds: t,
         engine,
         out: out.to_path_buf(),
@@ -70,7 +71,10 @@ fn sweep(a: &ValidateArgs, t: Thresholds, split: Split, out: &Path) -> anyhow::R
     let (frames, bar) = frames_and_bar(
         a,
         split,
-        "sensitivity {bar:40} {pos}/{len} tensors {elapsed} (eta {eta}) {msg}",
+        &format!(
+            "sensitivity {{bar:40}} {{pos}}/{{len}} {} {{elapsed}} (eta {{eta}}) {{msg}}",
+            a.group_by.plural()
+        ),
     )?;
     let data = a.data.display().to_string();
     let s = sensitivity(&opts, &frames, (&data, split), &bar);
@@ -80,8 +84,9 @@ fn sweep(a: &ValidateArgs, t: Thresholds, split: Split, out: &Path) -> anyhow::R
 
 fn print_summary(s: &Sensitivity, out: &Path) {
     println!(
-        "{} tensors swept on {} frames ({} base); most sensitive:",
+        "{} {} swept on {} frames ({} base); most sensitive:",
         s.groups.len(),
+        s.group_by.plural(),
         s.frames,
         s.group_type
     );
@@ -89,7 +94,7 @@ fn print_summary(s: &Sensitivity, out: &Path) {
         println!(
             "  {:<28} {:<5} disagreement {:5.1} %, p99 {:.4} m/s {:.4} rad/s",
             g.group,
-            g.ggml_type,
+            g.types(),
             100.0 * g.moved.disagreement,
             g.moved.p99_abs[0],
             g.moved.p99_abs[1]
