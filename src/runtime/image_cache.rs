@@ -6,7 +6,8 @@
 //! `mmproj-promoted.gguf`) is never served another file's embeddings, and two files with the
 //! same bytes share them. Never used where encodes are timed.
 
-use crate::{Error, Result};
+use crate::artifact::FileDigest;
+use crate::Result;
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::path::Path;
@@ -16,8 +17,8 @@ use std::sync::{Arc, Mutex};
 #[derive(Clone, Default)]
 pub struct ImageEmbeddingCache(Arc<Mutex<Store>>);
 
-/// (mmproj file hash, frame hash, image chunk of the frame).
-type Key = ([u8; 32], [u8; 32], usize);
+/// (mmproj file's sha256, frame hash, image chunk of the frame).
+type Key = (Arc<str>, [u8; 32], usize);
 
 #[derive(Default)]
 struct Store {
@@ -33,12 +34,9 @@ impl ImageEmbeddingCache {
         self.0.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// The mmproj's identity: SHA-256 of its bytes, read when a policy opens.
-    pub(crate) fn mmproj_hash(mmproj: &Path) -> Result<[u8; 32]> {
-        let mut f = std::fs::File::open(mmproj).map_err(|e| Error::io(mmproj, e))?;
-        let mut h = Sha256::new();
-        std::io::copy(&mut f, &mut h).map_err(|e| Error::io(mmproj, e))?;
-        Ok(h.finalize().into())
+    /// The mmproj's identity: the sha256 of its bytes, read when a policy opens.
+    pub(crate) fn mmproj_hash(mmproj: &Path) -> Result<Arc<str>> {
+        Ok(FileDigest::of(mmproj)?.sha256.into())
     }
 
     /// The frame's identity: its size and pixels.
@@ -104,9 +102,12 @@ mod tests {
         let f1 = ImageEmbeddingCache::frame_hash(&image::RgbImage::new(4, 4));
         let f2 = ImageEmbeddingCache::frame_hash(&image::RgbImage::new(4, 5));
         assert_ne!(f1, f2, "the size is part of a frame's identity");
-        cache.put((ha, f1, 0), vec![1.0, 2.0]);
-        assert_eq!(cache.get(&(ha, f1, 0)).unwrap().as_slice(), &[1.0, 2.0]);
-        for other in [(ha, f1, 1), (ha, f2, 0), (hb, f1, 0)] {
+        cache.put((ha.clone(), f1, 0), vec![1.0, 2.0]);
+        assert_eq!(
+            cache.get(&(ha.clone(), f1, 0)).unwrap().as_slice(),
+            &[1.0, 2.0]
+        );
+        for other in [(ha.clone(), f1, 1), (ha.clone(), f2, 0), (hb, f1, 0)] {
             assert!(cache.get(&other).is_none(), "{other:?}");
         }
         assert!(

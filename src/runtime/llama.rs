@@ -164,7 +164,7 @@ pub struct LlamaPolicy {
     /// Vision encodes run so far: shows whether the tile embedding was reused.
     image_encodes: u64,
     /// The shared cache and this policy's mmproj hash (its part of every key).
-    image_cache: Option<(ImageEmbeddingCache, [u8; 32])>,
+    image_cache: Option<(ImageEmbeddingCache, std::sync::Arc<str>)>,
     /// The current frame's pixel hash, when there is a cache to look it up in.
     frame_hash: Option<[u8; 32]>,
     text_path: PathBuf,
@@ -468,7 +468,7 @@ impl LlamaPolicy {
             .image_cache
             .as_ref()
             .zip(self.frame_hash)
-            .map(|((cache, mmproj), frame)| (cache, (*mmproj, frame, image)));
+            .map(|((cache, mmproj), frame)| (cache, (mmproj.clone(), frame, image)));
         if let Some(hit) = key.as_ref().and_then(|(cache, k)| cache.get(k)) {
             // mtmd only reads the buffer it is handed (mtmd_helper_decode_image_chunk).
             let p = hit.as_ptr() as *mut f32;
