@@ -907,7 +907,11 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
     );
     let html = std::fs::read_to_string(sens.join("sensitivity.html")).unwrap();
     assert!(html.contains("Tensors, most sensitive first"));
-    for f in ["sensitivity_groups.png", "sensitivity_sizes.svg"] {
+    for f in [
+        "sensitivity_groups.png",
+        "sensitivity_kl.svg",
+        "sensitivity_sizes.svg",
+    ] {
         assert!(sens.join(f).is_file(), "{f}");
     }
     if let Some(browser) = common::browser::chromium_or_skip() {
@@ -949,6 +953,27 @@ fn check_promotions(s: &serde_json::Value, sens: &Path, stdout: &str) {
     // The F32 GGUF drives exactly like candle; the harsh base fails, so promotion is needed.
     assert_eq!(files[0]["moved"]["disagreement"].as_f64(), Some(0.0));
     assert_eq!(files[3]["pass"], false, "{stdout}");
+    // The action tokens' KL is measured from the F32 pair itself: 0 there, above 0 once
+    // everything is at q2_k.
+    let kl = |c: &serde_json::Value| c["moved"]["mean_kl"].as_f64().unwrap();
+    assert_eq!(kl(&files[0]), 0.0, "{stdout}");
+    assert!(kl(&files[3]) > 0.0, "{stdout}");
+    // Ties in disagreement and codec distance go to the larger KL.
+    let groups = s["groups"].as_array().unwrap();
+    for w in groups.windows(2) {
+        let key = |g: &serde_json::Value| {
+            let m = &g["moved"];
+            (m["disagreement"].as_f64(), m["mean_bins"].as_f64())
+        };
+        if key(&w[0]) == key(&w[1]) {
+            assert!(
+                kl(&w[0]) >= kl(&w[1]),
+                "{} before {}",
+                w[0]["group"],
+                w[1]["group"]
+            );
+        }
+    }
     let rec = &s["recommended"];
     assert_eq!(rec["pass"], true);
     // Whole layers at q8_0 can add up to the Q8_0 file itself.
@@ -965,7 +990,6 @@ fn check_promotions(s: &serde_json::Value, sens: &Path, stdout: &str) {
     let (last, promoted) = ov.split_last().unwrap();
     assert_eq!(*last, ".*=q2_k");
     assert!(!promoted.is_empty());
-    let groups = s["groups"].as_array().unwrap();
     let ranked: Vec<String> = groups
         .iter()
         .flat_map(|g| g["tensors"].as_array().unwrap())

@@ -222,6 +222,44 @@ fn a_shared_image_cache_encodes_each_frame_once_across_policies_with_the_same_lo
     assert_eq!(third.image_encodes(), 0, "the same bytes at another path");
 }
 
+/// The sensitivity sweep's scores: `act_scored` decides as `act` does, its first step is the
+/// prompt's logits at the allowed tokens, each step's best allowed token is the one chosen, and
+/// feeding the answer back (`forced_scores`) reads the very same numbers.
+#[test]
+fn scored_answers_decide_as_act_and_forcing_the_answer_reads_the_same_scores() {
+    let f = fixture();
+    for (_, gguf) in [&f.bins, &f.text] {
+        let mmproj = spec(gguf, None, exact()).mmproj_path().unwrap();
+        let mut p = LlamaPolicy::open(gguf, &mmproj, None, &exact()).unwrap();
+        for frame in &frames() {
+            for instruction in INSTRUCTIONS {
+                let plain = litevla::policy::Policy::act(&mut p, frame, instruction).unwrap();
+                let (d, scores) = p.act_scored(frame, instruction).unwrap();
+                assert_eq!((&d.tokens, d.action), (&plain.tokens, plain.action));
+                assert_eq!(scores.len(), d.tokens.len(), "{}", gguf.display());
+                let prompt = p.prompt_logits(frame, instruction).unwrap();
+                for (i, step) in scores.iter().enumerate() {
+                    let allowed = p.codec().allowed_next(&d.tokens[..i]);
+                    assert_eq!(step.len(), allowed.len());
+                    if i == 0 {
+                        let want: Vec<f32> =
+                            allowed.iter().map(|&id| prompt[id as usize]).collect();
+                        assert_eq!(step, &want, "first step = the prompt's logits");
+                    }
+                    let best = (0..step.len())
+                        .max_by(|&a, &b| step[a].total_cmp(&step[b]).then(b.cmp(&a)))
+                        .unwrap();
+                    assert_eq!(allowed[best], d.tokens[i], "step {i}");
+                }
+                let forced = p.forced_scores(frame, instruction, &d.tokens).unwrap();
+                assert_eq!(forced, scores, "teacher forcing == the greedy run");
+                let one = p.forced_scores(frame, instruction, &d.tokens[..1]).unwrap();
+                assert_eq!(one, scores[..1]);
+            }
+        }
+    }
+}
+
 #[test]
 fn both_engines_refuse_a_contract_that_differs() {
     let f = fixture();

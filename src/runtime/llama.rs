@@ -528,33 +528,70 @@ impl LlamaPolicy {
         Ok(out)
     }
 
-    /// Logits of the last evaluated position.
-    fn last_logits(&self) -> Result<&[f32]> {
-        // SAFETY: after a decode with the last output requested; n_vocab floats.
-        let p = unsafe { sys::llama_get_logits_ith(self.ctx.0.as_ptr(), -1) };
-        if p.is_null() {
-            return Err(Error::Invalid("llama.cpp returned no logits".into()));
-        }
-        Ok(unsafe { std::slice::from_raw_parts(p, self.model.n_vocab()) })
+    /// What `act` decides, and at each answer step the logits of the tokens the codec allowed
+    /// there (in the codec's order): how sure the policy was, for comparing two files of one
+    /// model below the decision boundary.
+    pub fn act_scored(
+        &mut self,
+        frame: &image::RgbImage,
+        instruction: &str,
+    ) -> Result<(Decision, Vec<Vec<f32>>)> {
+        self.answer(frame, instruction, None, true)
     }
-}
 
-impl Policy for LlamaPolicy {
-    fn act(&mut self, frame: &image::RgbImage, instruction: &str) -> Result<Decision> {
+    /// The allowed tokens' logits at each step of `answer` fed back as if this policy had
+    /// chosen it (teacher forcing): another policy's answer scored by this one.
+    pub fn forced_scores(
+        &mut self,
+        frame: &image::RgbImage,
+        instruction: &str,
+        answer: &[u32],
+    ) -> Result<Vec<Vec<f32>>> {
+        Ok(self.answer(frame, instruction, Some(answer), true)?.1)
+    }
+
+    /// One frame's answer: greedy among the codec's allowed tokens, or `forced`'s tokens in turn
+    /// (cut at the token budget); with `keep`, each step's allowed logits too.
+    fn answer(
+        &mut self,
+        frame: &image::RgbImage,
+        instruction: &str,
+        forced: Option<&[u32]>,
+        keep: bool,
+    ) -> Result<(Decision, Vec<Vec<f32>>)> {
         let t0 = Instant::now();
         let (chunks, _bmp) = self.start_frame(frame, instruction)?;
         let preprocess = t0.elapsed();
         let (_, encode, prefill) = self.prefill(&chunks)?;
         let t1 = Instant::now();
         let end = self.codec.contract().end_token_id;
-        let mut tokens = Vec::new();
-        while tokens.len() < self.max_new_tokens {
+        let budget = forced.map_or(self.max_new_tokens, |f| f.len().min(self.max_new_tokens));
+        let (mut tokens, mut scores) = (Vec::new(), Vec::new());
+        while tokens.len() < budget {
             let allowed = self.codec.allowed_next(&tokens);
-            let Some(next) = argmax_among(self.last_logits()?, &allowed) else {
-                break;
+            let logits = self.last_logits()?;
+            if keep {
+                scores.push(
+                    allowed
+                        .iter()
+                        .map(|&id| {
+                            logits
+                                .get(id as usize)
+                                .copied()
+                                .unwrap_or(f32::NEG_INFINITY)
+                        })
+                        .collect(),
+                );
+            }
+            let next = match forced {
+                Some(f) => f[tokens.len()],
+                None => match argmax_among(logits, &allowed) {
+                    Some(id) => id,
+                    None => break,
+                },
             };
             tokens.push(next);
-            if next == end || tokens.len() == self.max_new_tokens {
+            if next == end || tokens.len() == budget {
                 break;
             }
             let mut tok = next as sys::llama_token;
@@ -569,7 +606,7 @@ impl Policy for LlamaPolicy {
         let decode = t1.elapsed();
         let t2 = Instant::now();
         let (action, refusal) = self.codec.decide(&tokens);
-        Ok(Decision {
+        let decision = Decision {
             action,
             tokens,
             refused: refusal.map(|r| r.to_string()),
@@ -580,7 +617,24 @@ impl Policy for LlamaPolicy {
                 decode,
                 parse: t2.elapsed(),
             },
-        })
+        };
+        Ok((decision, scores))
+    }
+
+    /// Logits of the last evaluated position.
+    fn last_logits(&self) -> Result<&[f32]> {
+        // SAFETY: after a decode with the last output requested; n_vocab floats.
+        let p = unsafe { sys::llama_get_logits_ith(self.ctx.0.as_ptr(), -1) };
+        if p.is_null() {
+            return Err(Error::Invalid("llama.cpp returned no logits".into()));
+        }
+        Ok(unsafe { std::slice::from_raw_parts(p, self.model.n_vocab()) })
+    }
+}
+
+impl Policy for LlamaPolicy {
+    fn act(&mut self, frame: &image::RgbImage, instruction: &str) -> Result<Decision> {
+        Ok(self.answer(frame, instruction, None, false)?.0)
     }
 
     fn contract(&self) -> Option<&crate::action::ActionContract> {

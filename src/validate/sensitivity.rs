@@ -10,6 +10,7 @@
 //! matching pattern wins; so "this tensor at TYPE, the rest F32" is ftype Q4_K_M with the
 //! overrides `^tensor$=TYPE` then `.*=f32`.
 
+use super::fidelity::position_kl;
 use super::{drift, open_checked, quality, run_policies, verdict, Quality, Thresholds, ValFrame};
 use crate::action::{ActionCodec, ActionContract, DIMS};
 use crate::artifact::export_name;
@@ -18,7 +19,7 @@ use crate::export::quantize::{bits_per_weight, quantize, type_name, TensorOverri
 use crate::export::{quantizable, tensor_types};
 use crate::policy::{Decision, Policy};
 use crate::report::{chart, write_chart, Axis, Bars, LineChart, Marker, Page, Series, Tone};
-use crate::runtime::{EngineOptions, ImageEmbeddingCache, PolicySpec};
+use crate::runtime::{EngineOptions, ImageEmbeddingCache, LlamaPolicy, PolicySpec, ReleaseGate};
 use crate::{Error, Result};
 use candle_core::quantized::GgmlDType;
 use indicatif::ProgressBar;
@@ -104,6 +105,12 @@ pub struct Moved {
     pub p99_abs: [f64; DIMS],
     /// Mean distance in codec steps, summed over the dimensions (breaks ranking ties).
     pub mean_bins: f64,
+    /// Mean KL divergence (nats) of the candidate's distribution over the codec's allowed
+    /// tokens from the F32 pair's, per answer step at which the candidate had answered as the
+    /// reference so far: how far it moved below the decision boundary (ranks what flips no
+    /// frame). 0 in reports written before it was measured.
+    #[serde(default)]
+    pub mean_kl: f64,
     pub refusals: usize,
 }
 
@@ -180,8 +187,8 @@ pub struct Sensitivity {
     /// `q4_k_m` (each tensor's type in llama.cpp's Q4_K_M mixture) or the `--type` asked.
     pub group_type: String,
     pub group_by: GroupBy,
-    /// Most sensitive first: disagreement, then mean distance in codec steps, then the
-    /// smaller tensor (the cheaper promotion).
+    /// Most sensitive first: disagreement, then mean distance in codec steps, then mean KL of
+    /// the action tokens, then the smaller tensor (the cheaper promotion).
     pub groups: Vec<Group>,
     /// F32, Q8_0, Q4_K_M (both files of each made by the quantizer), and the base of the
     /// promotions when `--type` is given.
@@ -198,6 +205,9 @@ pub struct Sensitivity {
 struct Judge<'a> {
     frames: &'a [ValFrame],
     reference: Vec<Decision>,
+    /// The F32 pair's allowed-token logits along the reference's answers, by frame and step:
+    /// what each candidate's own are compared with.
+    baseline: Vec<Vec<Vec<f32>>>,
     reference_quality: Quality,
     contract: ActionContract,
     codec: Box<dyn ActionCodec + Send + Sync>,
@@ -220,34 +230,86 @@ impl<'a> Judge<'a> {
         )?
         .remove(0);
         let reference_quality = quality(name, &reference, frames, codec.as_ref());
-        Ok(Judge {
+        // The user's F32 pair is checked against its export manifest, as every loaded pair is;
+        // the sweep's own files in the work folder have none.
+        crate::runtime::integrity::check_pair(
+            &opts.f32_text,
+            &opts.f32_mmproj,
+            &ReleaseGate::default(),
+        )?;
+        let mut judge = Judge {
             frames,
             reference,
+            baseline: Vec::new(),
             reference_quality,
             contract,
             codec,
             opts,
             images: ImageEmbeddingCache::new(),
-        })
+        };
+        let mut f32_pair = judge.open(&opts.f32_text, &opts.f32_mmproj)?;
+        judge.baseline = judge.each_frame(|img, f, i| {
+            f32_pair.forced_scores(img, &f.instruction, &judge.reference[i].tokens)
+        })?;
+        Ok(judge)
+    }
+
+    fn open(&self, text: &Path, mmproj: &Path) -> Result<LlamaPolicy> {
+        let engine = EngineOptions {
+            image_embeddings: Some(self.images.clone()),
+            ..self.opts.engine.clone()
+        };
+        LlamaPolicy::open(text, mmproj, Some(&self.contract), &engine)
+            .map_err(|e| Error::Invalid(format!("loading {}: {e}", text.display())))
+    }
+
+    /// `f(frame, val frame, index)` over the frames, naming the frame when it fails.
+    fn each_frame<T>(
+        &self,
+        mut f: impl FnMut(&image::RgbImage, &ValFrame, usize) -> Result<T>,
+    ) -> Result<Vec<T>> {
+        let mut out = Vec::with_capacity(self.frames.len());
+        for (i, v) in self.frames.iter().enumerate() {
+            let img = crate::model::image::load_frame(&v.image)?;
+            out.push(
+                f(&img, v, i).map_err(|e| Error::Invalid(format!("{}: {e}", v.image.display())))?,
+            );
+        }
+        Ok(out)
+    }
+
+    /// Mean KL(F32 || candidate) over the allowed tokens, at each step where the candidate's
+    /// answer so far is the reference's (after a first different token the two read different
+    /// prompts, and the flip is counted by the disagreement instead).
+    fn answer_kl(&self, decisions: &[Decision], scores: &[Vec<Vec<f32>>]) -> f64 {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for ((d, s), (r, b)) in decisions
+            .iter()
+            .zip(scores)
+            .zip(self.reference.iter().zip(&self.baseline))
+        {
+            for (i, (base, cand)) in b.iter().zip(s).enumerate() {
+                if d.tokens.get(..i) != r.tokens.get(..i) {
+                    break;
+                }
+                sum += position_kl(base, cand).0;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            0.0
+        } else {
+            sum / n as f64
+        }
     }
 
     fn moved(&self, name: &str, text: &Path, mmproj: &Path) -> Result<(Moved, Vec<String>)> {
-        let spec = PolicySpec {
-            model: text.display().to_string(),
-            mmproj: Some(mmproj.to_path_buf()),
-            engine: EngineOptions {
-                image_embeddings: Some(self.images.clone()),
-                ..self.opts.engine.clone()
-            },
-            ..Default::default()
-        };
-        let (mut p, _) = open_checked(&spec, Some(&self.contract))?;
-        let decisions = run_policies(
-            &mut [(name, p.as_mut() as &mut dyn Policy)],
-            self.frames,
-            &ProgressBar::hidden(),
-        )?
-        .remove(0);
+        let mut p = self.open(text, mmproj)?;
+        let (decisions, scores): (Vec<Decision>, Vec<_>) = self
+            .each_frame(|img, f, _| p.act_scored(img, &f.instruction))
+            .map_err(|e| Error::Invalid(format!("{name} on {e}")))?
+            .into_iter()
+            .unzip();
         let codec = self.codec.as_ref();
         let d = drift(("reference", &self.reference), (name, &decisions), codec);
         let q = quality(name, &decisions, self.frames, codec);
@@ -256,6 +318,7 @@ impl<'a> Judge<'a> {
             disagreement: 1.0 - d.token_agreement,
             p99_abs: std::array::from_fn(|i| d.dims[i].p99_abs),
             mean_bins: d.dims.iter().map(|x| x.mean_bins).sum(),
+            mean_kl: self.answer_kl(&decisions, &scores),
             refusals: q.refusals,
         };
         Ok((moved, v.failures))
@@ -312,14 +375,15 @@ fn smallest_passing(
     Ok(Some(ok))
 }
 
-/// Most sensitive first: disagreement, then mean distance in codec steps; equally sensitive,
-/// the cheaper promotion (the smaller tensor) first.
+/// Most sensitive first: disagreement, then mean distance in codec steps, then mean KL of the
+/// action tokens; equally sensitive, the cheaper promotion (the smaller tensor) first.
 fn rank(groups: &mut [Group]) {
     groups.sort_by(|a, b| {
         b.moved
             .disagreement
             .total_cmp(&a.moved.disagreement)
             .then(b.moved.mean_bins.total_cmp(&a.moved.mean_bins))
+            .then(b.moved.mean_kl.total_cmp(&a.moved.mean_kl))
             .then(a.bytes_saved.cmp(&b.bytes_saved))
             .then(a.group.cmp(&b.group))
     });
@@ -450,6 +514,17 @@ fn sweep(
         let (moved, _) = judge.moved(&group, pair.0, pair.1)?;
         let bytes_saved = file_len(src(part))?.saturating_sub(file_len(&one)?);
         let _ = std::fs::remove_file(&one);
+        // Without a terminal the bar draws nothing: a line per group shows a long sweep's pace
+        // in a log.
+        if bar.is_hidden() {
+            eprintln!(
+                "sensitivity {}/{}: {group} {:.1} % of frames moved, mean KL {:.3e}",
+                bar.position() + 1,
+                bar.length().unwrap_or(0),
+                100.0 * moved.disagreement,
+                moved.mean_kl
+            );
+        }
         rows.push(Group {
             group,
             part,
@@ -671,6 +746,18 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
         &bars,
         &format!("Each of the {plural} quantized alone, everything else F32."),
     );
+    let kl = chart::bars(&Bars {
+        title: format!("the same {plural}: how far the action tokens' distribution moved"),
+        x: Axis::new("mean KL from the F32 pair over the allowed tokens (nats)"),
+        labels: top.iter().map(|g| g.group.clone()).collect(),
+        values: top.iter().map(|g| g.moved.mean_kl).collect(),
+        threshold: None,
+    })?;
+    write_chart(&dir.join("sensitivity_kl.svg"), &kl)?;
+    page.chart(
+        &kl,
+        "Below the decision boundary: a group that flips no frame can still move the scores the next token is chosen from. Ranks ties in disagreement.",
+    );
     let candidates: Vec<&Candidate> = s.files.iter().chain(&s.search).collect();
     let point = |c: &&Candidate| (mib(c.bytes()), 100.0 * c.moved.disagreement);
     let sizes = chart::line_chart(&LineChart {
@@ -707,6 +794,7 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
                 c.name.clone(),
                 format!("{:.2}", mib(c.bytes())),
                 format!("{:.1} %", 100.0 * c.moved.disagreement),
+                format!("{:.3e}", c.moved.mean_kl),
                 format!("{:.4}", c.moved.p99_abs[0]),
                 format!("{:.4}", c.moved.p99_abs[1]),
                 c.overrides.len().to_string(),
@@ -723,6 +811,7 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
             "file",
             "total MiB",
             "disagreement",
+            "mean KL",
             "p99 linear_x (m/s)",
             "p99 angular_z (rad/s)",
             "overrides",
@@ -742,6 +831,7 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
                 g.bytes_saved.to_string(),
                 format!("{:.1} %", 100.0 * g.moved.disagreement),
                 format!("{:.3}", g.moved.mean_bins),
+                format!("{:.3e}", g.moved.mean_kl),
             ]
         })
         .collect();
@@ -754,6 +844,7 @@ fn page(s: &Sensitivity, dir: &Path) -> Result<Page> {
             "bytes saved",
             "disagreement",
             "mean steps",
+            "mean KL",
         ],
         &rows,
     );
@@ -767,12 +858,13 @@ fn mib(b: u64) -> f64 {
 fn candidate_row(out: &mut String, c: &Candidate) {
     let _ = writeln!(
         out,
-        "| {} | {:.2} | {:.2} | {:.2} | {:.1} % | {:.4} | {:.4} | {} | {} |",
+        "| {} | {:.2} | {:.2} | {:.2} | {:.1} % | {:.3e} | {:.4} | {:.4} | {} | {} |",
         c.name,
         mib(c.text_bytes),
         mib(c.mmproj_bytes),
         mib(c.bytes()),
         100.0 * c.moved.disagreement,
+        c.moved.mean_kl,
         c.moved.p99_abs[0],
         c.moved.p99_abs[1],
         c.overrides.len(),
@@ -784,7 +876,7 @@ fn candidate_row(out: &mut String, c: &Candidate) {
     );
 }
 
-const CANDIDATE_HEADER: &str = "| file | text MiB | mmproj MiB | total MiB | disagreement | p99 linear_x (m/s) | p99 angular_z (rad/s) | overrides | gate |\n|---|---|---|---|---|---|---|---|---|\n";
+const CANDIDATE_HEADER: &str = "| file | text MiB | mmproj MiB | total MiB | disagreement | mean KL | p99 linear_x (m/s) | p99 angular_z (rad/s) | overrides | gate |\n|---|---|---|---|---|---|---|---|---|---|\n";
 
 fn markdown(s: &Sensitivity, dir: &Path) -> String {
     let mut out = String::new();
@@ -851,14 +943,14 @@ fn markdown(s: &Sensitivity, dir: &Path) -> String {
     }
     let _ = writeln!(
         out,
-        "\n## {}\n\nEach quantized alone to its type in the {} base, everything else F32.\n\n| rank | group | file | type | bytes saved | disagreement | p99 linear_x (m/s) | p99 angular_z (rad/s) | mean steps |\n|---|---|---|---|---|---|---|---|---|",
+        "\n## {}\n\nEach quantized alone to its type in the {} base, everything else F32.\n\n| rank | group | file | type | bytes saved | disagreement | p99 linear_x (m/s) | p99 angular_z (rad/s) | mean steps | mean KL |\n|---|---|---|---|---|---|---|---|---|---|",
         s.group_by.heading(),
         s.group_type
     );
     for (i, g) in s.groups.iter().enumerate() {
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} | {} | {:.1} % | {:.4} | {:.4} | {:.3} |",
+            "| {} | {} | {} | {} | {} | {:.1} % | {:.4} | {:.4} | {:.3} | {:.3e} |",
             i + 1,
             g.group,
             match g.part {
@@ -870,7 +962,8 @@ fn markdown(s: &Sensitivity, dir: &Path) -> String {
             100.0 * g.moved.disagreement,
             g.moved.p99_abs[0],
             g.moved.p99_abs[1],
-            g.moved.mean_bins
+            g.moved.mean_bins,
+            g.moved.mean_kl
         );
     }
     out
@@ -881,6 +974,10 @@ mod tests {
     use super::*;
 
     fn group(name: &str, disagreement: f64, mean_bins: f64, bytes_saved: u64) -> Group {
+        scored(name, disagreement, mean_bins, 0.0, bytes_saved)
+    }
+
+    fn scored(name: &str, disagreement: f64, mean_bins: f64, kl: f64, bytes: u64) -> Group {
         Group {
             group: name.into(),
             part: Part::Text,
@@ -888,11 +985,12 @@ mod tests {
                 tensor: format!("{name}.weight"),
                 ggml_type: "q4_k".into(),
             }],
-            bytes_saved,
+            bytes_saved: bytes,
             moved: Moved {
                 disagreement,
                 p99_abs: [0.0; DIMS],
                 mean_bins,
+                mean_kl: kl,
                 refusals: 0,
             },
         }
@@ -924,7 +1022,7 @@ mod tests {
     }
 
     #[test]
-    fn ranking_puts_disagreement_then_distance_then_the_cheaper_tensor_first() {
+    fn ranking_puts_disagreement_then_distance_then_kl_then_the_cheaper_tensor_first() {
         let mut g = vec![
             group("a", 0.0, 0.0, 10),
             group("b", 0.1, 0.5, 10),
@@ -932,10 +1030,13 @@ mod tests {
             group("d", 0.5, 0.0, 10),
             group("e", 0.1, 0.5, 5),
             group("f", 0.0, 0.0, 10),
+            scored("g", 0.0, 0.0, 1e-3, 20),
+            scored("h", 0.0, 0.0, 2e-3, 20),
+            scored("i", 0.1, 0.5, 1e-4, 20),
         ];
         rank(&mut g);
         let order: Vec<&str> = g.iter().map(|g| g.group.as_str()).collect();
-        assert_eq!(order, ["d", "c", "e", "b", "a", "f"]);
+        assert_eq!(order, ["d", "c", "i", "e", "b", "h", "g", "a", "f"]);
     }
 
     #[test]

@@ -75,8 +75,9 @@ pub fn line(dir: &Path, n: usize) -> String {
 }
 
 /// Spawns `litevla ARGS`, SIGKILLs it as soon as `ready(dir)` holds (polling; no cleanup runs
-/// in the child), and returns whether the kill landed while it was still running. After 300 s
-/// it kills anyway, and the caller's checks of what was left then fail.
+/// in the child), and returns whether the kill landed while it was still running (the exit
+/// status says so, not the poll). After 300 s it kills anyway, and the caller's checks of what
+/// was left then fail.
 pub fn kill_when<S: AsRef<std::ffi::OsStr>>(
     args: &[S],
     dir: &Path,
@@ -101,6 +102,8 @@ pub fn kill_when<S: AsRef<std::ffi::OsStr>>(
         std::thread::sleep(Duration::from_millis(1));
     }
     child.kill().unwrap(); // SIGKILL on Unix
-    child.wait().unwrap();
-    true
+                           // A child that exited between the last poll and the signal is reaped with its own exit code:
+                           // that run finished, so the kill did not land.
+    use std::os::unix::process::ExitStatusExt;
+    child.wait().unwrap().signal().is_some()
 }

@@ -92,20 +92,22 @@ fn print_summary(s: &Sensitivity, out: &Path) {
     );
     for g in s.groups.iter().take(5) {
         println!(
-            "  {:<28} {:<5} disagreement {:5.1} %, p99 {:.4} m/s {:.4} rad/s",
+            "  {:<28} {:<5} disagreement {:5.1} %, mean KL {:.3e}, p99 {:.4} m/s {:.4} rad/s",
             g.group,
             g.types(),
             100.0 * g.moved.disagreement,
+            g.moved.mean_kl,
             g.moved.p99_abs[0],
             g.moved.p99_abs[1]
         );
     }
     for c in s.files.iter().chain(&s.search) {
         println!(
-            "  {:<24} {:8.2} MiB, disagreement {:5.1} %, p99 {:.4} / {:.4}: {}",
+            "  {:<24} {:8.2} MiB, disagreement {:5.1} %, mean KL {:.3e}, p99 {:.4} / {:.4}: {}",
             c.name,
             c.bytes() as f64 / (1u64 << 20) as f64,
             100.0 * c.moved.disagreement,
+            c.moved.mean_kl,
             c.moved.p99_abs[0],
             c.moved.p99_abs[1],
             if c.pass { "pass" } else { "fail" }
