@@ -15,6 +15,18 @@ fn litevla(args: &[&str]) -> std::process::Output {
         .expect("run litevla")
 }
 
+/// Runs `args`, expects exit `code`, returns stdout then stderr.
+fn expect(args: &[&str], code: i32) -> String {
+    let o = litevla(args);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(o.status.code(), Some(code), "litevla {args:?}:\n{text}");
+    text
+}
+
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
@@ -190,24 +202,21 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     ]);
     assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
     let report = tmp.path().join("report-untrained");
-    let v = litevla(&[
-        "validate",
-        "--reference",
-        merged.to_str().unwrap(),
-        "--candidate",
-        bad.join("untrained-q8_0.gguf").to_str().unwrap(),
-        "--data",
-        data.to_str().unwrap(),
-        "--max-frames",
-        "40",
-        "--out",
-        report.to_str().unwrap(),
-    ]);
-    assert_eq!(
-        v.status.code(),
-        Some(1),
-        "{}",
-        String::from_utf8_lossy(&v.stdout)
+    expect(
+        &[
+            "validate",
+            "--reference",
+            merged.to_str().unwrap(),
+            "--candidate",
+            bad.join("untrained-q8_0.gguf").to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--max-frames",
+            "40",
+            "--out",
+            report.to_str().unwrap(),
+        ],
+        1,
     );
     let r = json(&report.join("report.json"));
     assert!(r["drift"]["token_agreement"].as_f64().unwrap() < 0.95);
@@ -550,13 +559,7 @@ fn a_failing_gate_makes_the_demo_exit_1(out: &Path) {
     r["verdict"]["pass"] = false.into();
     std::fs::write(out.join(rel), serde_json::to_string_pretty(&r).unwrap()).unwrap();
     record_output(out, "validate q8_0", rel);
-    let run = litevla(&["demo", "--quick", "--out", out.to_str().unwrap()]);
-    assert_eq!(
-        run.status.code(),
-        Some(1),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    expect(&["demo", "--quick", "--out", out.to_str().unwrap()], 1);
     let m = json(&out.join("demo.json"));
     assert_eq!(m["verdict"], false);
     assert!(m["stages"]
@@ -852,14 +855,7 @@ fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
             sens.to_str().unwrap(),
         ];
         args.extend(frames);
-        let run = litevla(&args);
-        let stdout = String::from_utf8_lossy(&run.stdout);
-        assert_eq!(
-            run.status.code(),
-            Some(0),
-            "{stdout}\n{}",
-            String::from_utf8_lossy(&run.stderr)
-        );
+        let stdout = expect(&args, 0);
         let s = json(&sens.join("sensitivity.json"));
         assert_eq!(s["group_by"], group_by);
         let mut got: Vec<(String, usize)> = s["groups"]
@@ -1062,13 +1058,7 @@ fn check_recommended_pair(tmp: &Path, m: &str, sens: &Path, frames: &[&str]) {
         report.to_str().unwrap(),
     ];
     args.extend(frames);
-    let v = litevla(&args);
-    assert_eq!(
-        v.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&v.stdout)
-    );
+    expect(&args, 0);
     let repro = tmp.join("repro");
     let _ = std::fs::remove_dir_all(&repro);
     let overrides = sens.join("overrides.txt");

@@ -570,19 +570,6 @@ impl LlamaPolicy {
         while tokens.len() < budget {
             let allowed = self.codec.allowed_next(&tokens);
             let logits = self.last_logits()?;
-            if keep {
-                scores.push(
-                    allowed
-                        .iter()
-                        .map(|&id| {
-                            logits
-                                .get(id as usize)
-                                .copied()
-                                .unwrap_or(f32::NEG_INFINITY)
-                        })
-                        .collect(),
-                );
-            }
             let next = match forced {
                 Some(f) => f[tokens.len()],
                 None => match argmax_among(logits, &allowed) {
@@ -590,6 +577,11 @@ impl LlamaPolicy {
                     None => break,
                 },
             };
+            // One row per answer token; the contract's ids are in the vocabulary (checked when
+            // it was loaded for this tokenizer).
+            if keep {
+                scores.push(allowed.iter().map(|&id| logits[id as usize]).collect());
+            }
             tokens.push(next);
             if next == end || tokens.len() == budget {
                 break;

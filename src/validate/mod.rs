@@ -281,17 +281,29 @@ pub fn run_policies(
         return Ok(out);
     }
     bar.set_length(frames.len() as u64);
-    for f in frames {
-        let img = crate::model::image::load_frame(&f.image)?;
+    each_frame(frames, |img, f, _| {
         for ((name, p), decs) in policies.iter_mut().zip(out.iter_mut()) {
             let d = p
-                .act(&img, &f.instruction)
+                .act(img, &f.instruction)
                 .map_err(|e| Error::Invalid(format!("{name} on {}: {e}", f.image.display())))?;
             decs.push(d);
         }
         bar.inc(1);
-    }
+        Ok(())
+    })?;
     Ok(out)
+}
+
+/// `f(image, frame, index)` for each frame, its image loaded once.
+pub(crate) fn each_frame<T>(
+    frames: &[ValFrame],
+    mut f: impl FnMut(&image::RgbImage, &ValFrame, usize) -> Result<T>,
+) -> Result<Vec<T>> {
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, v)| f(&crate::model::image::load_frame(&v.image)?, v, i))
+        .collect()
 }
 
 /// The gate's answer.

@@ -11,7 +11,9 @@
 //! overrides `^tensor$=TYPE` then `.*=f32`.
 
 use super::fidelity::position_kl;
-use super::{drift, open_checked, quality, run_policies, verdict, Quality, Thresholds, ValFrame};
+use super::{
+    drift, each_frame, open_checked, quality, run_policies, verdict, Quality, Thresholds, ValFrame,
+};
 use crate::action::{ActionCodec, ActionContract, DIMS};
 use crate::artifact::export_name;
 use crate::data::Split;
@@ -248,8 +250,10 @@ impl<'a> Judge<'a> {
             images: ImageEmbeddingCache::new(),
         };
         let mut f32_pair = judge.open(&opts.f32_text, &opts.f32_mmproj)?;
-        judge.baseline = judge.each_frame(|img, f, i| {
-            f32_pair.forced_scores(img, &f.instruction, &judge.reference[i].tokens)
+        judge.baseline = each_frame(frames, |img, f, i| {
+            f32_pair
+                .forced_scores(img, &f.instruction, &judge.reference[i].tokens)
+                .map_err(|e| Error::Invalid(format!("f32 on {}: {e}", f.image.display())))
         })?;
         Ok(judge)
     }
@@ -261,21 +265,6 @@ impl<'a> Judge<'a> {
         };
         LlamaPolicy::open(text, mmproj, Some(&self.contract), &engine)
             .map_err(|e| Error::Invalid(format!("loading {}: {e}", text.display())))
-    }
-
-    /// `f(frame, val frame, index)` over the frames, naming the frame when it fails.
-    fn each_frame<T>(
-        &self,
-        mut f: impl FnMut(&image::RgbImage, &ValFrame, usize) -> Result<T>,
-    ) -> Result<Vec<T>> {
-        let mut out = Vec::with_capacity(self.frames.len());
-        for (i, v) in self.frames.iter().enumerate() {
-            let img = crate::model::image::load_frame(&v.image)?;
-            out.push(
-                f(&img, v, i).map_err(|e| Error::Invalid(format!("{}: {e}", v.image.display())))?,
-            );
-        }
-        Ok(out)
     }
 
     /// Mean KL(F32 || candidate) over the allowed tokens, at each step where the candidate's
@@ -305,11 +294,12 @@ impl<'a> Judge<'a> {
 
     fn moved(&self, name: &str, text: &Path, mmproj: &Path) -> Result<(Moved, Vec<String>)> {
         let mut p = self.open(text, mmproj)?;
-        let (decisions, scores): (Vec<Decision>, Vec<_>) = self
-            .each_frame(|img, f, _| p.act_scored(img, &f.instruction))
-            .map_err(|e| Error::Invalid(format!("{name} on {e}")))?
-            .into_iter()
-            .unzip();
+        let (decisions, scores): (Vec<Decision>, Vec<_>) = each_frame(self.frames, |img, f, _| {
+            p.act_scored(img, &f.instruction)
+                .map_err(|e| Error::Invalid(format!("{name} on {}: {e}", f.image.display())))
+        })?
+        .into_iter()
+        .unzip();
         let codec = self.codec.as_ref();
         let d = drift(("reference", &self.reference), (name, &decisions), codec);
         let q = quality(name, &decisions, self.frames, codec);
