@@ -3,29 +3,9 @@
 
 mod common;
 
+use common::{expect, litevla};
 use litevla::export::quantize::type_name;
 use std::path::Path;
-use std::process::Command;
-
-fn litevla(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .env("RAYON_NUM_THREADS", "2")
-        .output()
-        .expect("run litevla")
-}
-
-/// Runs `args`, expects exit `code`, returns stdout then stderr.
-fn expect(args: &[&str], code: i32) -> String {
-    let o = litevla(args);
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    assert_eq!(o.status.code(), Some(code), "litevla {args:?}:\n{text}");
-    text
-}
 
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()

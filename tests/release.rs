@@ -6,7 +6,7 @@
 mod common;
 
 use candle_core::quantized::gguf_file::Content;
-use common::kill_when;
+use common::{expect, kill_when, litevla};
 use indicatif::ProgressBar;
 use litevla::action::contract::{ActionContract, CodecRequest, Interval, CONTRACT_FILE};
 use litevla::artifact::{manifest_path, Manifest, PairCheck};
@@ -15,31 +15,11 @@ use litevla::model::LoadedModel;
 use std::ffi::OsStr;
 use std::fmt::Debug;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::sync::OnceLock;
-
-fn litevla<S: AsRef<OsStr>>(args: &[S]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .env("RAYON_NUM_THREADS", "2")
-        .output()
-        .expect("run litevla")
-}
 
 fn p(path: &Path) -> &str {
     path.to_str().unwrap()
-}
-
-/// Runs `args`, expects exit `code`, returns stdout + stderr.
-fn expect<S: AsRef<OsStr> + Debug>(args: &[S], code: i32) -> String {
-    let o = litevla(args);
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    assert_eq!(o.status.code(), Some(code), "litevla {args:?}:\n{text}");
-    text
 }
 
 /// Asserts `args` fails with a message naming `file`.

@@ -74,6 +74,27 @@ pub fn line(dir: &Path, n: usize) -> String {
     body.lines().nth(n - 1).unwrap().to_string()
 }
 
+/// Runs the `litevla` binary with `args` (two rayon threads, as CI has).
+pub fn litevla<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+        .args(args)
+        .env("RAYON_NUM_THREADS", "2")
+        .output()
+        .expect("run litevla")
+}
+
+/// Runs `args`, expects exit `code`, returns stdout then stderr.
+pub fn expect<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S], code: i32) -> String {
+    let o = litevla(args);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(o.status.code(), Some(code), "litevla {args:?}:\n{text}");
+    text
+}
+
 /// Spawns `litevla ARGS`, SIGKILLs it as soon as `ready(dir)` holds (polling; no cleanup runs
 /// in the child), and returns whether the kill landed while it was still running (the exit
 /// status says so, not the poll). After 300 s it kills anyway, and the caller's checks of what
