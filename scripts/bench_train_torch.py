@@ -11,7 +11,10 @@ processor's pixel values; `step.json` the LoRA and AdamW settings and n_prompt. 
 one litevla's trainer takes with a frozen vision tower: the connector output is computed once
 (not timed), then each step runs the text model on those features, lm_head on the rows that
 predict the action tokens, cross-entropy, backward into the LoRA factors, gradient clipping
-and AdamW. Prints one JSON line: per-step seconds, median, peak RSS (VmHWM).
+and AdamW. Prints one JSON line: per-step seconds, median, peak RSS (VmHWM). With
+`--vision-runs N` it also times N more vision tower + connector forwards under no_grad (the
+feature cache's pass) and reports how far its features are from litevla's (`features` in
+step.safetensors).
 """
 import argparse
 import json
@@ -41,6 +44,7 @@ def main():
     ap.add_argument("--threads", type=int, required=True)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--vision-runs", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -64,6 +68,15 @@ def main():
     inner = model.base_model.model  # Idefics3ForConditionalGeneration with LoRA layers
     with torch.no_grad():
         features = inner.model.get_image_features(pixels)
+        vision_times = []
+        for _ in range(args.vision_runs):
+            t0 = time.perf_counter()
+            inner.model.get_image_features(pixels)
+            vision_times.append(time.perf_counter() - t0)
+    ours = t.get("features")
+    vision_diff = None
+    if ours is not None:
+        vision_diff = (features.reshape(ours.shape) - ours).abs().max().item()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(
         params,
@@ -104,6 +117,9 @@ def main():
                 "median_s": statistics.median(times),
                 "first_loss": losses[0],
                 "peak_rss_bytes": peak_rss(),
+                "vision_seconds": vision_times,
+                "vision_median_s": statistics.median(vision_times) if vision_times else None,
+                "vision_max_abs_diff": vision_diff,
             }
         )
     )

@@ -1,4 +1,4 @@
-//! `litevla bench-train` on the tiny scaffold: it runs, the frozen-matmul and composed steps
+//! `litevla bench-train` on the tiny scaffold: it runs, our kernels and candle's composed ops
 //! compute the same loss, and (opt-in, LITEVLA_PYTHON_TESTS=1: needs torch + peft) the
 //! PyTorch script runs the same sequence, so its first loss (B = 0: the base model's loss)
 //! matches litevla's.
@@ -45,8 +45,13 @@ fn bench_train_runs_and_engines_agree_on_the_first_loss() {
     let first = |t: &serde_json::Value| t["first_loss"].as_f64().unwrap();
     let ours = first(&r["litevla"]);
     assert!(ours.is_finite() && ours > 0.0);
-    // Bit-identical forward: the same loss with and without the frozen-matmul op.
-    assert_eq!(ours, first(&r["litevla_composed"]));
+    // The fused kernels' forward is the composed ops' within rounding; the frozen-matmul op's
+    // is bit-identical to candle's matmul.
+    let composed = r["composed"].as_array().unwrap();
+    assert_eq!(composed.len(), 2);
+    let kernels = first(&composed[0]);
+    assert!((ours - kernels).abs() <= 1e-5 * ours, "{ours} vs {kernels}");
+    assert_eq!(kernels, first(&composed[1]));
     assert_eq!(r["litevla"]["step_seconds"].as_array().unwrap().len(), 2);
     assert!(r["litevla"]["peak_rss_bytes"].as_u64().unwrap() > 0);
     if python.is_some() {

@@ -21,9 +21,14 @@ pub struct BenchTrainArgs {
     /// Untimed steps first.
     #[arg(long, default_value_t = 2)]
     pub warmup: usize,
-    /// Also time candle's composed matmul for frozen weights (the step before FrozenMatmul).
+    /// Also time the step with candle's composed ops: norm, softmax, RoPE and SwiGLU composed
+    /// (the step before the fused kernels), then the frozen matmul composed too.
     #[arg(long)]
     pub compare_composed: bool,
+    /// Timed vision tower + connector forwards per engine (the feature cache's inference
+    /// pass on the bench frame); 0 skips them.
+    #[arg(long, default_value_t = 3)]
+    pub vision_runs: usize,
     /// Python with torch, transformers and peft: runs the same step in PyTorch too.
     #[arg(long)]
     pub python: Option<PathBuf>,
@@ -62,6 +67,7 @@ pub fn run(a: BenchTrainArgs) -> anyhow::Result<ExitCode> {
         steps: a.steps,
         warmup: a.warmup,
         compare_composed: a.compare_composed,
+        vision_runs: a.vision_runs,
         python: a.python,
         script: a.script,
         work_dir: work.clone(),
@@ -89,11 +95,13 @@ pub fn run(a: BenchTrainArgs) -> anyhow::Result<ExitCode> {
         )
     };
     show(&r.litevla);
-    if let Some(c) = &r.litevla_composed {
-        show(c);
+    r.composed.iter().for_each(show);
+    if let [kernels, plain] = &r.composed[..] {
         println!(
-            "frozen-matmul speedup: {:.2}x (composed / litevla)",
-            c.median_s / r.litevla.median_s
+            "fused-kernel speedup: {:.2}x, frozen-matmul speedup: {:.2}x, both: {:.2}x",
+            kernels.median_s / r.litevla.median_s,
+            plain.median_s / kernels.median_s,
+            plain.median_s / r.litevla.median_s
         );
     }
     if let Some(t) = &r.torch {
@@ -113,6 +121,21 @@ pub fn run(a: BenchTrainArgs) -> anyhow::Result<ExitCode> {
         println!(
             "ratio litevla / torch: {:.2} (<= 1 means litevla is at least as fast)",
             r.litevla.median_s / med
+        );
+    }
+    if let Some(ours) = r.vision_median_s {
+        let theirs = r.torch.as_ref().and_then(|t| t["vision_median_s"].as_f64());
+        println!(
+            "vision tower + connector, {} tiles: litevla median {ours:.3} s{}",
+            r.vision_tiles,
+            theirs.map_or(String::new(), |t| format!(
+                ", torch {t:.3} s, ratio {:.2} (features differ by at most {:.1e})",
+                ours / t,
+                r.torch
+                    .as_ref()
+                    .and_then(|t| t["vision_max_abs_diff"].as_f64())
+                    .unwrap_or(f64::NAN)
+            ))
         );
     }
     if let Some(p) = &a.json {

@@ -9,6 +9,7 @@ use crate::{Error, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -143,18 +144,27 @@ impl Dropout {
         let Some(rng) = guard.as_mut() else {
             return Ok(x.clone());
         };
-        let keep = 1.0 / (1.0 - self.p);
-        let mask: Vec<f32> = (0..x.elem_count())
-            .map(|_| {
-                if rng.random::<f32>() < self.p {
-                    0.0
-                } else {
-                    keep
-                }
-            })
-            .collect();
-        let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
-        x * mask
+        let mask = Tensor::from_vec(self.mask(rng, x.elem_count()), x.shape(), x.device())?;
+        x * mask.to_dtype(x.dtype())?
+    }
+
+    /// The next `n` mask entries of `rng`'s stream, drawn in parallel: each chunk's copy of the
+    /// stream starts at its own word (one `u32` per `f32` draw), so the mask is the one a
+    /// single sequential pass draws, on any thread count, and `rng` ends where that pass would.
+    fn mask(&self, rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+        const CHUNK: usize = 1 << 15;
+        let (p, keep) = (self.p, 1.0 / (1.0 - self.p));
+        let (start, base) = (rng.get_word_pos(), rng.clone());
+        let mut mask = vec![0f32; n];
+        mask.par_chunks_mut(CHUNK).enumerate().for_each(|(c, m)| {
+            let mut r = base.clone();
+            r.set_word_pos(start + (c * CHUNK) as u128);
+            for v in m {
+                *v = if r.random::<f32>() < p { 0.0 } else { keep };
+            }
+        });
+        rng.set_word_pos(start + n as u128);
+        mask
     }
 }
 
@@ -162,16 +172,20 @@ impl Dropout {
 pub(crate) struct LoraLayer {
     a: Var,
     b: Var,
-    scale: f64,
+    /// alpha / r
+    pub scale: f64,
     dropout: Arc<Dropout>,
 }
 
 impl LoraLayer {
-    /// `(alpha/r) * B(A(dropout(x)))` for `x` of any rank >= 2.
-    pub fn delta(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let x = self.dropout.apply(x)?;
-        let h = super::ops::linear(&x, self.a.as_tensor(), None)?;
-        super::ops::linear(&h, self.b.as_tensor(), None)? * self.scale
+    /// `A(dropout(x))`: the adapter's rank-r activations, for `x` of any rank >= 2.
+    pub fn down(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        super::ops::linear(&self.dropout.apply(x)?, self.a.as_tensor(), None)
+    }
+
+    /// `B` (out, r), which maps [`Self::down`]'s activations to the projection's output.
+    pub fn up(&self) -> &Tensor {
+        self.b.as_tensor()
     }
 }
 
@@ -439,7 +453,33 @@ fn module_rng(seed: u64, module: &str) -> ChaCha8Rng {
 mod tests {
     use super::*;
     use crate::model::smolvlm::tests::{loss, micro_config, random_varmap_model};
-    use crate::model::Mode;
+    use crate::model::{ops, Mode};
+    use candle_core::DType;
+
+    #[test]
+    fn the_parallel_dropout_mask_is_the_sequential_draw() {
+        let d = Dropout {
+            p: 0.25,
+            rng: Mutex::new(None),
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut serial = rng.clone();
+        // Two calls, the first ending mid-chunk, so the second starts at an odd word.
+        for n in [100_003, 70_000] {
+            let got = d.mask(&mut rng, n);
+            let want: Vec<f32> = (0..n)
+                .map(|_| {
+                    if serial.random::<f32>() < 0.25 {
+                        0.0
+                    } else {
+                        4.0 / 3.0
+                    }
+                })
+                .collect();
+            assert_eq!(got, want);
+            assert_eq!(rng.get_word_pos(), serial.get_word_pos());
+        }
+    }
 
     fn config(targets: TargetModules) -> LoraConfig {
         LoraConfig {
@@ -543,8 +583,17 @@ mod tests {
             scale,
             dropout: ad.dropout.clone(),
         };
-        let d1 = layer(&ad, 2.0).delta(&x).unwrap();
-        let d2 = layer(&ad, 4.0).delta(&x).unwrap();
+        // The projection with a zero weight is the delta alone.
+        let zero = Tensor::zeros(
+            (ad.params[0].b.dim(0).unwrap(), 32),
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let delta = |l: LoraLayer| {
+            ops::lora_linear(&x, &zero, None, &l.down(&x).unwrap(), l.up(), l.scale).unwrap()
+        };
+        let (d1, d2) = (delta(layer(&ad, 2.0)), delta(layer(&ad, 4.0)));
         let manual = (x.matmul(&ad.params[0].a.t().unwrap()).unwrap())
             .matmul(&ad.params[0].b.t().unwrap())
             .unwrap();

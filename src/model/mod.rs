@@ -1,6 +1,7 @@
 //! SmolVLM (Idefics3) in candle: one implementation for training and inference.
 
 pub mod config;
+pub mod fused;
 pub mod generate;
 pub mod hub;
 pub mod image;

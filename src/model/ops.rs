@@ -1,8 +1,11 @@
 //! Ops that exist twice in candle 0.11: a fused kernel that records no backward pass, and a
 //! composed one that autograd can differentiate. The fused kernels silently cut the graph
-//! (candle issues #2168, #3569, #3568), so training must use the composed ones.
+//! (candle issues #2168, #3569, #3568), so training takes our own differentiable kernels
+//! ([`fused`](super::fused)) on the CPU and the composed ops elsewhere.
 
-use candle_core::{Result, Tensor, D};
+use super::fused;
+use candle_core::{Device, Result, Tensor, D};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Whether a forward pass must be differentiable.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -10,13 +13,15 @@ pub enum Mode {
     /// Fused kernels; no gradients flow through norms, softmax or RoPE.
     #[default]
     Infer,
-    /// Composed ops only, so every parameter upstream of the loss gets a gradient.
+    /// Differentiable ops only (fused on the CPU, composed elsewhere), so every parameter
+    /// upstream of the loss gets a gradient.
     Train,
 }
 
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: Mode) -> Result<Tensor> {
     match mode {
         Mode::Infer => candle_nn::ops::rms_norm(&x.contiguous()?, weight, eps as f32),
+        Mode::Train if fuse(mode, x) => fused::rms_norm(x, weight, eps as f32),
         Mode::Train => candle_nn::ops::rms_norm_slow(x, weight, eps as f32),
     }
 }
@@ -34,10 +39,67 @@ pub fn layer_norm(
     }
 }
 
-pub fn softmax_last_dim(x: &Tensor, mode: Mode) -> Result<Tensor> {
+/// `softmax(q k^T * scale) v` for `q` of `(b, h, t, d)` and `k`, `v` of `(b, kv, s, d)`, `h` a
+/// multiple of `kv` (grouped-query attention: query head `i` reads kv head `i / (h / kv)`).
+/// With `causal = Some(past)` the `t` queries sit at positions `past..past + t` and query `i`
+/// sees keys `0..=past + i` only. The fused kernel serves inference too: one task per head
+/// beats candle's batched matmul, which runs the heads' small GEMMs one after another, and
+/// it never writes the `(b, h, t, s)` scores out (measured on the vision forward,
+/// docs/train-bench.md).
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: Option<usize>,
+    mode: Mode,
+) -> Result<Tensor> {
+    if FUSED.load(Ordering::Relaxed) && fused::supported(q) {
+        return fused::attention(q, k, v, scale as f32, causal);
+    }
+    let rep = q.dim(1)? / k.dim(1)?;
+    let k = repeat_kv(k, rep)?.contiguous()?;
+    let v = repeat_kv(v, rep)?.contiguous()?;
+    let mut s = (q.matmul(&k.t()?)? * scale)?;
+    if let Some(past) = causal {
+        let t = s.dim(D::Minus2)?;
+        if t > 1 {
+            s = s.broadcast_add(&causal_mask(t, past, s.device())?)?;
+        }
+    }
+    let p = match mode {
+        Mode::Infer => candle_nn::ops::softmax_last_dim(&s)?,
+        Mode::Train => candle_nn::ops::softmax(&s, D::Minus1)?,
+    };
+    p.matmul(&v)
+}
+
+/// Repeat each kv head `n` times along the head axis (HF `repeat_kv`: head h uses kv h / n).
+fn repeat_kv(x: &Tensor, n: usize) -> Result<Tensor> {
+    if n == 1 {
+        return Ok(x.clone());
+    }
+    let (b, kv, t, d) = x.dims4()?;
+    x.unsqueeze(2)?
+        .expand((b, kv, n, t, d))?
+        .reshape((b, kv * n, t, d))
+}
+
+/// (t, past + t) additive mask: query i (at position past + i) sees keys 0..=past + i.
+fn causal_mask(t: usize, past: usize, dev: &Device) -> Result<Tensor> {
+    let mask: Vec<f32> = (0..t)
+        .flat_map(|i| {
+            (0..past + t).map(move |j| if j > past + i { f32::NEG_INFINITY } else { 0.0 })
+        })
+        .collect();
+    Tensor::from_vec(mask, (t, past + t), dev)
+}
+
+/// SwiGLU's `silu(g) * u`.
+pub fn silu_mul(g: &Tensor, u: &Tensor, mode: Mode) -> Result<Tensor> {
     match mode {
-        Mode::Infer => candle_nn::ops::softmax_last_dim(x),
-        Mode::Train => candle_nn::ops::softmax(x, D::Minus1),
+        _ if fuse(mode, g) => fused::silu_mul(g, u),
+        _ => g.silu()? * u,
     }
 }
 
@@ -45,6 +107,7 @@ pub fn softmax_last_dim(x: &Tensor, mode: Mode) -> Result<Tensor> {
 pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor, mode: Mode) -> Result<Tensor> {
     match mode {
         Mode::Infer => candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin),
+        Mode::Train if fuse(mode, x) => fused::rope(x, cos, sin),
         Mode::Train => candle_nn::rotary_emb::rope_slow(x, cos, sin),
     }
 }
@@ -57,7 +120,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     let in_dim = *dims.last().expect("rank >= 1");
     let rows: usize = dims[..dims.len() - 1].iter().product();
     let x2 = x.reshape((rows, in_dim))?;
-    let frozen = FROZEN_MATMUL.load(std::sync::atomic::Ordering::Relaxed);
+    let frozen = FROZEN_MATMUL.load(Ordering::Relaxed);
     let y = if frozen && !w.track_op() && x2.track_op() && x2.device().is_cpu() {
         x2.apply_op2(&w.t()?, FrozenMatmul)?
     } else {
@@ -72,12 +135,60 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     y.reshape(out_dims)
 }
 
-static FROZEN_MATMUL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+/// Which of our own training kernels are on: [`FrozenMatmul`] and the [`fused`] ops. Both are
+/// on by default; `bench-train --compare-composed` switches them off to time candle's composed
+/// step in the same run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Kernels {
+    pub frozen_matmul: bool,
+    pub fused: bool,
+}
 
-/// Switches [`FrozenMatmul`] off (candle's composed matmul for every weight), so `bench-train`
-/// can time the step both ways in one run. On by default.
-pub fn set_frozen_matmul(enabled: bool) {
-    FROZEN_MATMUL.store(enabled, std::sync::atomic::Ordering::Relaxed);
+/// A frozen projection with its LoRA delta: `x @ w.T + scale * h @ up.T (+ b)` for `x` of any
+/// rank >= 2, `h` the adapter's rank-r activations of the same leading shape and `up` (out, r).
+/// Fused on the CPU for a frozen `w` (see [`fused::lora_linear`]), composed otherwise.
+pub fn lora_linear(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    h: &Tensor,
+    up: &Tensor,
+    scale: f64,
+) -> Result<Tensor> {
+    if !(FUSED.load(Ordering::Relaxed) && fused::supported(x) && !w.track_op()) {
+        let delta = linear(h, up, None)?;
+        let delta = if scale == 1.0 {
+            delta
+        } else {
+            (delta * scale)?
+        };
+        return linear(x, w, b)? + delta;
+    }
+    let dims = x.dims().to_vec();
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let x2 = x.reshape((rows, x.dim(D::Minus1)?))?;
+    let h2 = h.reshape((rows, h.dim(D::Minus1)?))?;
+    let y = fused::lora_linear(&x2, w, &h2, up, scale as f32)?;
+    let y = match b {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    let mut out_dims = dims;
+    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
+    y.reshape(out_dims)
+}
+
+static FROZEN_MATMUL: AtomicBool = AtomicBool::new(true);
+static FUSED: AtomicBool = AtomicBool::new(true);
+
+pub fn set_kernels(k: Kernels) {
+    FROZEN_MATMUL.store(k.frozen_matmul, Ordering::Relaxed);
+    FUSED.store(k.fused, Ordering::Relaxed);
+}
+
+/// Training takes the fused kernel for `x`: switched on, and a CPU f32 tensor.
+fn fuse(mode: Mode, x: &Tensor) -> bool {
+    mode == Mode::Train && FUSED.load(Ordering::Relaxed) && fused::supported(x)
 }
 
 /// `x @ wt` for 2-D `x` and a frozen (untracked) `wt`, whose backward returns the input
@@ -214,8 +325,11 @@ mod tests {
                 Box::new(|m| layer_norm(x.as_tensor(), &w, &b, 1e-6, m).unwrap()),
             ),
             (
-                "softmax",
-                Box::new(|m| softmax_last_dim(x.as_tensor(), m).unwrap()),
+                "attention",
+                Box::new(|m| {
+                    let x = x.as_tensor();
+                    attention(x, &(x * 0.5).unwrap(), &x.cos().unwrap(), 0.5, Some(0), m).unwrap()
+                }),
             ),
             (
                 "rope",

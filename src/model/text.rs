@@ -92,17 +92,6 @@ impl Layer {
     }
 }
 
-/// Repeat each kv head `n` times along the head axis (HF `repeat_kv`: head h uses kv h / n).
-fn repeat_kv(x: &Tensor, n: usize) -> Result<Tensor> {
-    if n == 1 {
-        return Ok(x.clone());
-    }
-    let (b, kv, t, d) = x.dims4()?;
-    x.unsqueeze(2)?
-        .expand((b, kv, n, t, d))?
-        .reshape((b, kv * n, t, d))
-}
-
 impl Attention {
     fn forward(
         &self,
@@ -128,30 +117,11 @@ impl Attention {
         };
         *cache = Some((k.clone(), v.clone()));
         let past = k.dim(2)? - t;
-        let rep = self.heads / self.kv_heads;
-        let k = repeat_kv(&k, rep)?.contiguous()?;
-        let v = repeat_kv(&v, rep)?.contiguous()?;
-        let mut scores = (q.matmul(&k.t()?)? * (hd as f64).powf(-0.5))?;
-        if t > 1 {
-            scores = scores.broadcast_add(&causal_mask(t, past, x.device())?)?;
-        }
-        let p = ops::softmax_last_dim(&scores, mode)?;
-        let o = p
-            .matmul(&v)?
+        let o = ops::attention(&q, &k, &v, (hd as f64).powf(-0.5), Some(past), mode)?
             .transpose(1, 2)?
             .reshape((b, t, self.heads * hd))?;
         self.o.forward(&o)
     }
-}
-
-/// (t, past + t) additive mask: query i (at position past + i) sees keys 0..=past + i.
-fn causal_mask(t: usize, past: usize, dev: &Device) -> Result<Tensor> {
-    let mask: Vec<f32> = (0..t)
-        .flat_map(|i| {
-            (0..past + t).map(move |j| if j > past + i { f32::NEG_INFINITY } else { 0.0 })
-        })
-        .collect();
-    Tensor::from_vec(mask, (t, past + t), dev)
 }
 
 impl TextModel {
@@ -239,7 +209,7 @@ impl TextModel {
             let m = ops::rms_norm(&x, &l.post_norm, eps, mode)?;
             let g = l.mlp.gate.forward(&m)?;
             let u = l.mlp.up.forward(&m)?;
-            x = (x + l.mlp.down.forward(&(g.silu()? * u)?)?)?;
+            x = (x + l.mlp.down.forward(&ops::silu_mul(&g, &u, mode)?)?)?;
         }
         ops::rms_norm(&x, &self.norm, eps, mode)
     }

@@ -24,10 +24,9 @@ impl LinearW {
         Ok(Self { w, b, lora: None })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = ops::linear(x, &self.w, self.b.as_ref())?;
         match &self.lora {
-            Some(l) => y + l.delta(x)?,
-            None => Ok(y),
+            Some(l) => ops::lora_linear(x, &self.w, self.b.as_ref(), &l.down(x)?, l.up(), l.scale),
+            None => ops::linear(x, &self.w, self.b.as_ref()),
         }
     }
 }
@@ -94,9 +93,9 @@ impl EncoderLayer {
         let k = split(self.k.forward(&a)?)?;
         let v = split(self.v.forward(&a)?)?;
         let scale = (self.head_dim as f64).powf(-0.5);
-        let scores = (q.matmul(&k.t()?)? * scale)?;
-        let p = ops::softmax_last_dim(&scores, mode)?;
-        let o = p.matmul(&v)?.transpose(1, 2)?.reshape((b, n, hid))?;
+        let o = ops::attention(&q, &k, &v, scale, None, mode)?
+            .transpose(1, 2)?
+            .reshape((b, n, hid))?;
         let x = (x + self.o.forward(&o)?)?;
         let m = self.ln2.forward(&x, mode)?;
         let m = self.fc2.forward(&self.fc1.forward(&m)?.gelu()?)?;

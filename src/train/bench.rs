@@ -10,7 +10,8 @@ use super::recipe::Recipe;
 use super::trainer::{accumulated_grads, Cached, Example};
 use crate::action::{Action, ActionContract, Interval};
 use crate::model::lora::{LoraAdapter, TargetModules};
-use crate::model::{ops, LoadedModel, Mode};
+use crate::model::ops::{self, Kernels};
+use crate::model::{LoadedModel, Mode};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
 use indicatif::ProgressBar;
@@ -30,8 +31,12 @@ pub struct BenchTrainOptions {
     pub recipe_origin: String,
     pub steps: usize,
     pub warmup: usize,
-    /// Also time candle's composed matmul for frozen weights (the pre-`FrozenMatmul` step).
+    /// Also time the step with candle's composed ops instead of our kernels: the fused ops
+    /// off, then `FrozenMatmul` off too (plain candle autograd).
     pub compare_composed: bool,
+    /// Timed vision tower + connector forwards (inference, the feature cache's pass) per
+    /// engine, after the untimed one that makes the step's features; 0 skips them.
+    pub vision_runs: usize,
     /// Python with torch + transformers + peft; runs the PyTorch step when given.
     pub python: Option<PathBuf>,
     pub script: PathBuf,
@@ -57,7 +62,12 @@ pub struct BenchTrainReport {
     pub n_target: usize,
     pub lora_params: usize,
     pub litevla: StepTiming,
-    pub litevla_composed: Option<StepTiming>,
+    /// With `compare_composed`: the composed kernels, then composed kernels and matmul.
+    pub composed: Vec<StepTiming>,
+    /// The frame's image tiles, and litevla's vision forward times (`vision_runs` of them).
+    pub vision_tiles: usize,
+    pub vision_seconds: Vec<f64>,
+    pub vision_median_s: Option<f64>,
     pub torch: Option<serde_json::Value>,
 }
 
@@ -106,6 +116,13 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
     )?;
     let target = contract.codec()?.encode(Action::from_array([0.2, -0.3]));
     let features = lm.model.frame_features(&enc.pixels, Mode::Infer)?.detach();
+    let vision_seconds = (0..opts.vision_runs)
+        .map(|_| {
+            let t0 = Instant::now();
+            lm.model.frame_features(&enc.pixels, Mode::Infer)?;
+            Ok(t0.elapsed().as_secs_f64())
+        })
+        .collect::<Result<Vec<_>>>()?;
     let n_prompt = enc.input_ids.len();
     let mut ids = enc.input_ids.clone();
     ids.extend(&target);
@@ -120,53 +137,72 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
     let lcfg = recipe.lora.config(&opts.model)?;
     let targets = lcfg.targets.clone();
 
-    progress.set_length(((opts.warmup + opts.steps) * (1 + opts.compare_composed as usize)) as u64);
-    let run = |composed: bool, lm: &mut LoadedModel| -> Result<(StepTiming, usize)> {
-        ops::set_frozen_matmul(!composed);
-        reset_peak_rss();
-        let adapter = LoraAdapter::init(&mut lm.model, lcfg.clone(), recipe.seed)?;
-        let vars = adapter.vars();
-        let mut opt = AdamW::new(&vars)?;
-        let mut times = Vec::new();
-        let mut first_loss = f64::NAN;
-        for i in 0..opts.warmup + opts.steps {
-            adapter.train(i as u64);
-            let t0 = Instant::now();
-            let (mut g, loss) = accumulated_grads(lm, &vars, &[vec![&ex]], Cached::Connector)?;
-            clip(&mut g, recipe.optimizer.max_grad_norm)?;
-            opt.step(&vars, &g, recipe.optimizer.lr, &recipe.optimizer)?;
-            let dt = t0.elapsed().as_secs_f64();
-            if i == 0 {
-                first_loss = loss;
-            }
-            if i >= opts.warmup {
-                times.push(dt);
-            }
-            progress.inc(1);
-        }
-        ops::set_frozen_matmul(true);
-        let engine = if composed {
-            "litevla (composed matmul for frozen weights)"
-        } else {
-            "litevla"
-        };
-        let timing = StepTiming {
-            engine: engine.into(),
-            median_s: median(&times),
-            step_seconds: times,
-            peak_rss_bytes: peak_rss(),
-            first_loss,
-        };
-        Ok((timing, adapter.num_params()))
+    let ours = Kernels {
+        frozen_matmul: true,
+        fused: true,
     };
-    progress.set_message("litevla");
-    let (litevla, lora_params) = run(false, &mut lm)?;
-    let litevla_composed = if opts.compare_composed {
-        progress.set_message("litevla composed");
-        Some(run(true, &mut lm)?.0)
+    let variants: Vec<(Kernels, &str)> = if opts.compare_composed {
+        vec![
+            (
+                Kernels {
+                    fused: false,
+                    ..ours
+                },
+                "litevla, composed norm/softmax/RoPE/SwiGLU",
+            ),
+            (
+                Kernels {
+                    fused: false,
+                    frozen_matmul: false,
+                },
+                "litevla, composed kernels and matmul",
+            ),
+        ]
     } else {
-        None
+        Vec::new()
     };
+    progress.set_length(((opts.warmup + opts.steps) * (1 + variants.len())) as u64);
+    let run =
+        |kernels: Kernels, engine: &str, lm: &mut LoadedModel| -> Result<(StepTiming, usize)> {
+            ops::set_kernels(kernels);
+            reset_peak_rss();
+            let adapter = LoraAdapter::init(&mut lm.model, lcfg.clone(), recipe.seed)?;
+            let vars = adapter.vars();
+            let mut opt = AdamW::new(&vars)?;
+            let mut times = Vec::new();
+            let mut first_loss = f64::NAN;
+            for i in 0..opts.warmup + opts.steps {
+                adapter.train(i as u64);
+                let t0 = Instant::now();
+                let (mut g, loss) = accumulated_grads(lm, &vars, &[vec![&ex]], Cached::Connector)?;
+                clip(&mut g, recipe.optimizer.max_grad_norm)?;
+                opt.step(&vars, &g, recipe.optimizer.lr, &recipe.optimizer)?;
+                let dt = t0.elapsed().as_secs_f64();
+                if i == 0 {
+                    first_loss = loss;
+                }
+                if i >= opts.warmup {
+                    times.push(dt);
+                }
+                progress.inc(1);
+            }
+            ops::set_kernels(ours);
+            let timing = StepTiming {
+                engine: engine.into(),
+                median_s: median(&times),
+                step_seconds: times,
+                peak_rss_bytes: peak_rss(),
+                first_loss,
+            };
+            Ok((timing, adapter.num_params()))
+        };
+    progress.set_message("litevla");
+    let (litevla, lora_params) = run(ours, "litevla", &mut lm)?;
+    let mut composed = Vec::new();
+    for (kernels, engine) in variants {
+        progress.set_message("litevla composed");
+        composed.push(run(kernels, engine, &mut lm)?.0);
+    }
     let threads = candle_core::utils::get_num_threads();
     let torch = match &opts.python {
         None => None,
@@ -175,7 +211,15 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
             let pixels = enc.pixels.tensor.clone();
             drop(lm);
             Some(run_torch(
-                opts, py, &ids, &pixels, n_prompt, &recipe, &targets, threads,
+                opts,
+                py,
+                &ids,
+                &pixels,
+                &ex.features,
+                n_prompt,
+                &recipe,
+                &targets,
+                threads,
             )?)
         }
     };
@@ -185,7 +229,10 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
         n_target: target.len(),
         lora_params,
         litevla,
-        litevla_composed,
+        composed,
+        vision_tiles: enc.pixels.tensor.dim(0)?,
+        vision_median_s: (!vision_seconds.is_empty()).then(|| median(&vision_seconds)),
+        vision_seconds,
         torch,
     })
 }
@@ -196,6 +243,7 @@ fn run_torch(
     python: &Path,
     ids: &[u32],
     pixels: &Tensor,
+    features: &Tensor,
     n_prompt: usize,
     recipe: &Recipe,
     targets: &TargetModules,
@@ -211,6 +259,8 @@ fn run_torch(
         &HashMap::from([
             ("input_ids".to_string(), ids_t),
             ("pixel_values".to_string(), pixels.clone()),
+            // The torch side reports how far its own features are from these.
+            ("features".to_string(), features.clone()),
         ]),
         &inputs,
     )?;
@@ -238,6 +288,7 @@ fn run_torch(
         .args(["--threads", &threads.to_string()])
         .args(["--steps", &opts.steps.to_string()])
         .args(["--warmup", &opts.warmup.to_string()])
+        .args(["--vision-runs", &opts.vision_runs.to_string()])
         .output()
         .map_err(|e| Error::io(python, e))?;
     let stdout = String::from_utf8_lossy(&out.stdout);

@@ -1,0 +1,1032 @@
+//! Differentiable fused CPU kernels for training (f32, contiguous rows): RMSNorm, attention
+//! (scores, causal mask, softmax and the weighted values in one op), RoPE, SwiGLU's
+//! `silu(g) * u` and a LoRA projection (frozen weight plus delta).
+//!
+//! candle's fused kernels record no backward pass (ops.rs), so training used to compose each
+//! of these from 4 to 12 element-wise ops: each one a fresh buffer, a pass over memory and a
+//! backward node, all on one thread (candle's element-wise maps are serial), while the other
+//! core spun waiting for the next matmul (docs/train-bench.md's profile). Here each op is one
+//! pass with its rows split over rayon's pool, and its backward is another fused kernel.
+//! `tests` checks values and gradients against the composed ops (within 1e-6 relative).
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Whether `x` can take the fused path: CPU f32 (the composed ops serve other devices and
+/// dtypes).
+pub fn supported(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == candle_core::DType::F32
+}
+
+/// Rows per rayon task: small rows are grouped so a task holds at least this many elements.
+const MIN_TASK_ELEMS: usize = 16 * 1024;
+
+fn rows_per_task(row_len: usize) -> usize {
+    MIN_TASK_ELEMS.div_ceil(row_len.max(1))
+}
+
+fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        bail!("{op}: f32 only, got {:?}", s.dtype())
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => bail!("{op}: the input must be contiguous"),
+    }
+}
+
+fn last_dim(l: &Layout, op: &str) -> Result<usize> {
+    match l.dims().last() {
+        Some(&n) if n > 0 => Ok(n),
+        _ => bail!("{op}: empty last dimension in {:?}", l.shape()),
+    }
+}
+
+fn same_shape(a: &Layout, b: &Layout, op: &str) -> Result<()> {
+    if a.shape() != b.shape() {
+        bail!("{op}: shapes {:?} and {:?} differ", a.shape(), b.shape())
+    }
+    Ok(())
+}
+
+/// `out[row] = f(row index, inputs' rows)` over rows of `n`, in parallel.
+fn map_rows<const K: usize>(
+    ins: [&[f32]; K],
+    n: usize,
+    f: impl Fn(usize, [&[f32]; K], &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let mut out = vec![0f32; ins[0].len()];
+    out.par_chunks_mut(n)
+        .enumerate()
+        .with_min_len(rows_per_task(n))
+        .for_each(|(r, o)| f(r, ins.map(|x| &x[r * n..(r + 1) * n]), o));
+    out
+}
+
+fn contiguous(t: &Tensor) -> Result<Tensor> {
+    t.contiguous()
+}
+
+// ---- RMSNorm --------------------------------------------------------------------------------
+
+/// `x / sqrt(mean(x^2) + eps) * w` over the last dim, as `candle_nn::ops::rms_norm_slow`.
+pub fn rms_norm(x: &Tensor, w: &Tensor, eps: f32) -> Result<Tensor> {
+    contiguous(x)?.apply_op2(&contiguous(w)?, RmsNorm { eps })
+}
+
+struct RmsNorm {
+    eps: f32,
+}
+
+fn rms_denominator(x: &[f32], eps: f32) -> f32 {
+    (x.iter().map(|v| v * v).sum::<f32>() / x.len() as f32 + eps).sqrt()
+}
+
+fn norm_weight<'a>(w: &'a CpuStorage, wl: &Layout, n: usize, op: &str) -> Result<&'a [f32]> {
+    let w = slice(w, wl, op)?;
+    if w.len() != n {
+        bail!("{op}: weight has {} entries for rows of {n}", w.len())
+    }
+    Ok(w)
+}
+
+impl CustomOp2 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "fused-rms-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let n = last_dim(xl, self.name())?;
+        let (x, w) = (
+            slice(x, xl, self.name())?,
+            norm_weight(w, wl, n, self.name())?,
+        );
+        let eps = self.eps;
+        let y = map_rows([x], n, |_, [x], y| {
+            let d = rms_denominator(x, eps);
+            for ((y, x), w) in y.iter_mut().zip(x).zip(w) {
+                *y = x / d * w;
+            }
+        });
+        Ok((CpuStorage::F32(y), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = contiguous(g)?;
+        let dx = x.apply_op3_no_bwd(w, &g, &RmsNormGradX { eps: self.eps })?;
+        // A frozen norm (LoRA) needs no weight gradient; pretraining's Var weights do.
+        let dw = if w.track_op() {
+            Some(x.apply_op2_no_bwd(&g, &RmsNormGradW { eps: self.eps })?)
+        } else {
+            None
+        };
+        Ok((Some(dx), dw))
+    }
+}
+
+/// `dx = (g w - xhat mean(g w xhat)) / d` with `xhat = x / d`.
+struct RmsNormGradX {
+    eps: f32,
+}
+
+impl CustomOp3 for RmsNormGradX {
+    fn name(&self) -> &'static str {
+        "fused-rms-norm-grad-x"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        g: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        same_shape(xl, gl, self.name())?;
+        let n = last_dim(xl, self.name())?;
+        let (x, g) = (slice(x, xl, self.name())?, slice(g, gl, self.name())?);
+        let w = norm_weight(w, wl, n, self.name())?;
+        let eps = self.eps;
+        let dx = map_rows([x, g], n, |_, [x, g], dx| {
+            let d = rms_denominator(x, eps);
+            let dot: f32 = x.iter().zip(g).zip(w).map(|((x, g), w)| g * w * x).sum();
+            let c = dot / (d * d * n as f32);
+            for (((dx, x), g), w) in dx.iter_mut().zip(x).zip(g).zip(w) {
+                *dx = (g * w - x * c) / d;
+            }
+        });
+        Ok((CpuStorage::F32(dx), xl.shape().clone()))
+    }
+}
+
+/// `dw = sum over rows of g xhat`.
+struct RmsNormGradW {
+    eps: f32,
+}
+
+impl CustomOp2 for RmsNormGradW {
+    fn name(&self) -> &'static str {
+        "fused-rms-norm-grad-w"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        g: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        same_shape(xl, gl, self.name())?;
+        let n = last_dim(xl, self.name())?;
+        let (x, g) = (slice(x, xl, self.name())?, slice(g, gl, self.name())?);
+        let eps = self.eps;
+        // Partial sums over fixed blocks of rows, added in block order: the same sums in the
+        // same order on every run and thread count (rayon's own fold splits where it steals).
+        let rows = rows_per_task(n) * n;
+        let partials: Vec<Vec<f32>> = x
+            .par_chunks(rows)
+            .zip(g.par_chunks(rows))
+            .map(|(x, g)| {
+                let mut acc = vec![0f32; n];
+                for (x, g) in x.chunks(n).zip(g.chunks(n)) {
+                    let d = rms_denominator(x, eps);
+                    for ((a, x), g) in acc.iter_mut().zip(x).zip(g) {
+                        *a += g * (x / d);
+                    }
+                }
+                acc
+            })
+            .collect();
+        let mut dw = vec![0f32; n];
+        for p in &partials {
+            dw.iter_mut().zip(p).for_each(|(a, b)| *a += b);
+        }
+        Ok((CpuStorage::F32(dw), Shape::from(n)))
+    }
+}
+
+// ---- RoPE -----------------------------------------------------------------------------------
+
+/// Rotate-half RoPE on `(batch, heads, seq, head_dim)` with `cos`/`sin` of `(seq, head_dim/2)`,
+/// as `candle_nn::rotary_emb::rope_slow`.
+pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    contiguous(x)?.apply_op3(
+        &contiguous(cos)?,
+        &contiguous(sin)?,
+        Rope { inverse: false },
+    )
+}
+
+/// The rotation by each position's angle; its transpose (the backward) rotates by minus the
+/// angle, i.e. the same kernel with `sin` negated.
+struct Rope {
+    inverse: bool,
+}
+
+impl CustomOp3 for Rope {
+    fn name(&self) -> &'static str {
+        "fused-rope"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        cos: &CpuStorage,
+        cl: &Layout,
+        sin: &CpuStorage,
+        sl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (t, d) = match xl.dims() {
+            [_, _, t, d] if d % 2 == 0 => (*t, *d),
+            dims => bail!("{}: x must be (b, h, t, even d), got {dims:?}", self.name()),
+        };
+        let half = d / 2;
+        same_shape(cl, sl, self.name())?;
+        if cl.dims() != [t, half] {
+            bail!(
+                "{}: cos/sin are {:?}, need ({t}, {half})",
+                self.name(),
+                cl.dims()
+            )
+        }
+        let x = slice(x, xl, self.name())?;
+        let (cos, sin) = (slice(cos, cl, self.name())?, slice(sin, sl, self.name())?);
+        let sign = if self.inverse { -1.0 } else { 1.0 };
+        let y = map_rows([x], d, |r, [x], y| {
+            let pos = r % t;
+            let (c, s) = (&cos[pos * half..][..half], &sin[pos * half..][..half]);
+            let (x1, x2) = x.split_at(half);
+            let (y1, y2) = y.split_at_mut(half);
+            for j in 0..half {
+                let s = sign * s[j];
+                y1[j] = x1[j] * c[j] - x2[j] * s;
+                y2[j] = x2[j] * c[j] + x1[j] * s;
+            }
+        });
+        Ok((CpuStorage::F32(y), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let inverse = Rope {
+            inverse: !self.inverse,
+        };
+        let dx = contiguous(g)?.apply_op3_no_bwd(cos, sin, &inverse)?;
+        Ok((Some(dx), None, None))
+    }
+}
+
+// ---- SwiGLU ---------------------------------------------------------------------------------
+
+/// `silu(g) * u`, the Llama MLP's gate, as `g.silu()? * u`.
+pub fn silu_mul(g: &Tensor, u: &Tensor) -> Result<Tensor> {
+    contiguous(g)?.apply_op2(&contiguous(u)?, SiluMul)
+}
+
+struct SiluMul;
+
+fn sigmoid(v: f32) -> f32 {
+    1.0 / (1.0 + (-v).exp())
+}
+
+impl CustomOp2 for SiluMul {
+    fn name(&self) -> &'static str {
+        "fused-silu-mul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        g: &CpuStorage,
+        gl: &Layout,
+        u: &CpuStorage,
+        ul: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        same_shape(gl, ul, self.name())?;
+        let n = last_dim(gl, self.name())?;
+        let (g, u) = (slice(g, gl, self.name())?, slice(u, ul, self.name())?);
+        let y = map_rows([g, u], n, |_, [g, u], y| {
+            for ((y, g), u) in y.iter_mut().zip(g).zip(u) {
+                // candle's silu: v / (1 + exp(-v)).
+                *y = g / (1.0 + (-g).exp()) * u;
+            }
+        });
+        Ok((CpuStorage::F32(y), gl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        g: &Tensor,
+        u: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = contiguous(dy)?;
+        let grad = |wrt_gate| {
+            if (if wrt_gate { g } else { u }).track_op() {
+                g.apply_op3_no_bwd(u, &dy, &SiluMulGrad { wrt_gate })
+                    .map(Some)
+            } else {
+                Ok(None)
+            }
+        };
+        Ok((grad(true)?, grad(false)?))
+    }
+}
+
+/// `dg = dy u sigmoid(g) (1 + g (1 - sigmoid(g)))` or `du = dy silu(g)`.
+struct SiluMulGrad {
+    wrt_gate: bool,
+}
+
+impl CustomOp3 for SiluMulGrad {
+    fn name(&self) -> &'static str {
+        "fused-silu-mul-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        g: &CpuStorage,
+        gl: &Layout,
+        u: &CpuStorage,
+        ul: &Layout,
+        dy: &CpuStorage,
+        dl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        same_shape(gl, ul, self.name())?;
+        same_shape(gl, dl, self.name())?;
+        let n = last_dim(gl, self.name())?;
+        let name = self.name();
+        let (g, u, dy) = (
+            slice(g, gl, name)?,
+            slice(u, ul, name)?,
+            slice(dy, dl, name)?,
+        );
+        let wrt_gate = self.wrt_gate;
+        let out = map_rows([g, u, dy], n, |_, [g, u, dy], out| {
+            for (((o, g), u), dy) in out.iter_mut().zip(g).zip(u).zip(dy) {
+                let s = sigmoid(*g);
+                *o = if wrt_gate {
+                    dy * u * s * (1.0 + g * (1.0 - s))
+                } else {
+                    dy * g * s
+                };
+            }
+        });
+        Ok((CpuStorage::F32(out), gl.shape().clone()))
+    }
+}
+
+// ---- attention ------------------------------------------------------------------------------
+
+/// `softmax(q k^T * scale) v` per head, for `q` of `(b, h, t, d)` and `k`, `v` of `(b, kv, s, d)`
+/// with `h` a multiple of `kv` (query head `i` reads kv head `i / (h / kv)`, HF's `repeat_kv`
+/// without the copy). With `causal = Some(past)` the `t` queries sit at positions
+/// `past..past + t` and query `i` sees keys `0..=past + i` only.
+///
+/// One rayon task per (batch, head) runs its three small GEMMs single-threaded; candle's
+/// batched matmul runs them one after another, each split over the pool. The `(t, s)`
+/// probabilities live in the task's scratch only: the backward recomputes them from `q` and
+/// `k` (as flash attention does), so training keeps no `(b, h, t, s)` tensor per layer.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f32,
+    causal: Option<usize>,
+) -> Result<Tensor> {
+    contiguous(q)?.apply_op3(
+        &contiguous(k)?,
+        &contiguous(v)?,
+        Attention { scale, causal },
+    )
+}
+
+struct Attention {
+    scale: f32,
+    causal: Option<usize>,
+}
+
+/// The sizes of one attention call, checked.
+#[derive(Clone, Copy)]
+struct Dims {
+    b: usize,
+    h: usize,
+    kv: usize,
+    t: usize,
+    s: usize,
+    d: usize,
+}
+
+impl Dims {
+    fn of(ql: &Layout, kl: &Layout, vl: &Layout, op: &str) -> Result<Self> {
+        let (&[b, h, t, d], &[kb, kv, s, kd]) = (ql.dims(), kl.dims()) else {
+            bail!(
+                "{op}: q and k must be 4-D, got {:?} and {:?}",
+                ql.dims(),
+                kl.dims()
+            )
+        };
+        same_shape(kl, vl, op)?;
+        if kb != b || kd != d || kv == 0 || h % kv != 0 || t == 0 || s == 0 {
+            bail!("{op}: q {:?} does not fit k/v {:?}", ql.dims(), kl.dims())
+        }
+        Ok(Self { b, h, kv, t, s, d })
+    }
+
+    /// The kv head that query head `qh` (counted over batch and heads) reads.
+    fn kv_of(&self, qh: usize) -> usize {
+        (qh / self.h) * self.kv + (qh % self.h) / (self.h / self.kv)
+    }
+}
+
+/// `dst (m x n) = beta * lhs (m x k) @ rhs (k x n) (+ dst if accumulate)`. Strides are (row,
+/// column) in elements. Single-threaded unless `par` says otherwise: in attention the caller's
+/// rayon task is the unit of parallelism.
+#[allow(clippy::too_many_arguments)]
+fn gemm_into(
+    dst: &mut [f32],
+    (m, n, k): (usize, usize, usize),
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+    beta: f32,
+    accumulate: bool,
+    par: gemm::Parallelism,
+) {
+    assert!(dst.len() >= m * n, "gemm_into: destination too small");
+    let last = |rs: usize, cs: usize, rows: usize, cols: usize| (rows - 1) * rs + (cols - 1) * cs;
+    assert!(
+        lhs.len() > last(lhs_rs, lhs_cs, m, k),
+        "gemm_into: lhs too small"
+    );
+    assert!(
+        rhs.len() > last(rhs_rs, rhs_cs, k, n),
+        "gemm_into: rhs too small"
+    );
+    // Safety: the asserts above keep every index the strides reach inside the slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            beta,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+impl Attention {
+    /// The probabilities of query head `qh` into `p` (t x s): scaled scores, masked softmax.
+    fn probs(&self, dims: Dims, q: &[f32], k: &[f32], p: &mut [f32]) {
+        let Dims { t, s, d, .. } = dims;
+        gemm_into(p, (t, s, d), q, (d, 1), k, (1, d), self.scale, false, ONE);
+        for (i, row) in p.chunks_mut(s).enumerate() {
+            let seen = self.causal.map_or(s, |past| (past + i + 1).min(s));
+            let (row, hidden) = row.split_at_mut(seen);
+            hidden.fill(0.0);
+            let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            row.iter_mut().for_each(|v| *v = (*v - m).exp());
+            let sum: f32 = row.iter().sum();
+            row.iter_mut().for_each(|v| *v /= sum);
+        }
+    }
+}
+
+/// One thread per GEMM: the attention's tasks run in parallel themselves.
+const ONE: gemm::Parallelism = gemm::Parallelism::None;
+
+/// Head `i`'s block of a `(.., rows, d)` buffer.
+fn head(x: &[f32], i: usize, rows: usize, d: usize) -> &[f32] {
+    &x[i * rows * d..(i + 1) * rows * d]
+}
+
+impl CustomOp3 for Attention {
+    fn name(&self) -> &'static str {
+        "fused-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        q: &CpuStorage,
+        ql: &Layout,
+        k: &CpuStorage,
+        kl: &Layout,
+        v: &CpuStorage,
+        vl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = Dims::of(ql, kl, vl, self.name())?;
+        let Dims { t, s, d, .. } = dims;
+        let name = self.name();
+        let (q, k, v) = (
+            slice(q, ql, name)?,
+            slice(k, kl, name)?,
+            slice(v, vl, name)?,
+        );
+        let mut out = vec![0f32; q.len()];
+        out.par_chunks_mut(t * d).enumerate().for_each_init(
+            || vec![0f32; t * s],
+            |p, (qh, o)| {
+                let kvh = dims.kv_of(qh);
+                self.probs(dims, head(q, qh, t, d), head(k, kvh, s, d), p);
+                gemm_into(
+                    o,
+                    (t, d, s),
+                    p,
+                    (s, 1),
+                    head(v, kvh, s, d),
+                    (d, 1),
+                    1.0,
+                    false,
+                    ONE,
+                );
+            },
+        );
+        Ok((CpuStorage::F32(out), ql.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let op = AttentionGrad {
+            fwd: Attention {
+                scale: self.scale,
+                causal: self.causal,
+            },
+            grad: contiguous(grad)?,
+        };
+        let packed = q.apply_op3_no_bwd(k, v, &op)?;
+        let (nq, nk) = (q.elem_count(), k.elem_count());
+        let dq = packed.narrow(0, 0, nq)?.reshape(q.shape())?;
+        let dk = packed.narrow(0, nq, nk)?.reshape(k.shape())?;
+        let dv = packed.narrow(0, nq + nk, nk)?.reshape(v.shape())?;
+        Ok((Some(dq), Some(dk), Some(dv)))
+    }
+}
+
+/// The gradients of [`Attention`] for the output gradient `grad`, packed as `[dq | dk | dv]`.
+struct AttentionGrad {
+    fwd: Attention,
+    grad: Tensor,
+}
+
+impl CustomOp3 for AttentionGrad {
+    fn name(&self) -> &'static str {
+        "fused-attention-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        q: &CpuStorage,
+        ql: &Layout,
+        k: &CpuStorage,
+        kl: &Layout,
+        v: &CpuStorage,
+        vl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = Dims::of(ql, kl, vl, self.name())?;
+        let Dims { b, h, kv, t, s, d } = dims;
+        let name = self.name();
+        let (q, k, v) = (
+            slice(q, ql, name)?,
+            slice(k, kl, name)?,
+            slice(v, vl, name)?,
+        );
+        let (storage, gl) = self.grad.storage_and_layout();
+        let candle_core::Storage::Cpu(g) = &*storage else {
+            bail!("{name}: the gradient is not on the CPU")
+        };
+        let g = slice(g, gl, name)?;
+        if gl.dims() != ql.dims() {
+            bail!("{name}: gradient {:?} for q {:?}", gl.dims(), ql.dims())
+        }
+        let scale = self.fwd.scale;
+        // Per query head: dq, and its share of dk and dv (summed over each kv group below).
+        let mut dq = vec![0f32; q.len()];
+        let mut dk_h = vec![0f32; b * h * s * d];
+        let mut dv_h = vec![0f32; b * h * s * d];
+        dq.par_chunks_mut(t * d)
+            .zip(dk_h.par_chunks_mut(s * d))
+            .zip(dv_h.par_chunks_mut(s * d))
+            .enumerate()
+            .for_each_init(
+                || (vec![0f32; t * s], vec![0f32; t * s]),
+                |(p, dp), (qh, ((dq, dk), dv))| {
+                    let kvh = dims.kv_of(qh);
+                    let (qm, km, vm) = (head(q, qh, t, d), head(k, kvh, s, d), head(v, kvh, s, d));
+                    let gm = head(g, qh, t, d);
+                    self.fwd.probs(dims, qm, km, p);
+                    // dv = p^T g; dp = g v^T.
+                    gemm_into(dv, (s, d, t), p, (1, s), gm, (d, 1), 1.0, false, ONE);
+                    gemm_into(dp, (t, s, d), gm, (d, 1), vm, (1, d), 1.0, false, ONE);
+                    // dscores = scale p (dp - rowsum(dp p)); masked entries have p = 0.
+                    for (pr, dr) in p.chunks(s).zip(dp.chunks_mut(s)) {
+                        let dot: f32 = pr.iter().zip(dr.iter()).map(|(p, g)| p * g).sum();
+                        for (g, p) in dr.iter_mut().zip(pr) {
+                            *g = scale * p * (*g - dot);
+                        }
+                    }
+                    // dq = ds k; dk = ds^T q.
+                    gemm_into(dq, (t, d, s), dp, (s, 1), km, (d, 1), 1.0, false, ONE);
+                    gemm_into(dk, (s, d, t), dp, (1, s), qm, (d, 1), 1.0, false, ONE);
+                },
+            );
+        let rep = h / kv;
+        let group = |per_head: &[f32]| -> Vec<f32> {
+            let mut out = vec![0f32; b * kv * s * d];
+            out.par_chunks_mut(s * d).enumerate().for_each(|(kvh, o)| {
+                let first = (kvh / kv) * h + (kvh % kv) * rep;
+                for qh in first..first + rep {
+                    o.iter_mut()
+                        .zip(head(per_head, qh, s, d))
+                        .for_each(|(o, x)| *o += x);
+                }
+            });
+            out
+        };
+        let (dk, dv) = (group(&dk_h), group(&dv_h));
+        let mut packed = dq;
+        packed.extend_from_slice(&dk);
+        packed.extend_from_slice(&dv);
+        let n = packed.len();
+        Ok((CpuStorage::F32(packed), Shape::from(n)))
+    }
+}
+
+// ---- LoRA projection ------------------------------------------------------------------------
+
+/// `x @ w.T + scale * h @ up.T` for 2-D `x` (rows, in), a frozen `w` (out, in), the adapter's
+/// rank-r activations `h` (rows, r) and its up factor `up` (out, r): a LoRA projection in one
+/// op. The composed form keeps the frozen output and the delta alive until the backward pass,
+/// two (rows, out) tensors per adapted projection that the backward never reads (the 256M's
+/// batch-4 fine-tune held 5.8 GB of them); this op keeps only its inputs.
+pub fn lora_linear(x: &Tensor, w: &Tensor, h: &Tensor, up: &Tensor, scale: f32) -> Result<Tensor> {
+    let op = LoraLinear {
+        w: contiguous(w)?,
+        scale,
+    };
+    contiguous(x)?.apply_op3(&contiguous(h)?, &contiguous(up)?, op)
+}
+
+struct LoraLinear {
+    w: Tensor,
+    scale: f32,
+}
+
+impl CustomOp3 for LoraLinear {
+    fn name(&self) -> &'static str {
+        "fused-lora-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        h: &CpuStorage,
+        hl: &Layout,
+        up: &CpuStorage,
+        ul: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let name = self.name();
+        let (storage, wl) = self.w.storage_and_layout();
+        let candle_core::Storage::Cpu(w) = &*storage else {
+            bail!("{name}: the weight is not on the CPU")
+        };
+        let (&[rows, k], &[hr, r], &[out, ur], &[wo, wk]) =
+            (xl.dims(), hl.dims(), ul.dims(), wl.dims())
+        else {
+            bail!("{name}: x, h, up and w must be 2-D")
+        };
+        if hr != rows || ur != r || wo != out || wk != k {
+            bail!(
+                "{name}: x {:?}, h {:?}, up {:?} and w {:?} do not fit",
+                xl.dims(),
+                hl.dims(),
+                ul.dims(),
+                wl.dims()
+            )
+        }
+        let (x, h, up, w) = (
+            slice(x, xl, name)?,
+            slice(h, hl, name)?,
+            slice(up, ul, name)?,
+            slice(w, wl, name)?,
+        );
+        let par = match candle_core::utils::get_num_threads() {
+            1 => gemm::Parallelism::None,
+            n => gemm::Parallelism::Rayon(n),
+        };
+        let mut y = vec![0f32; rows * out];
+        // y = x w^T, then y += scale h up^T.
+        gemm_into(
+            &mut y,
+            (rows, out, k),
+            x,
+            (k, 1),
+            w,
+            (1, k),
+            1.0,
+            false,
+            par,
+        );
+        gemm_into(
+            &mut y,
+            (rows, out, r),
+            h,
+            (r, 1),
+            up,
+            (1, r),
+            self.scale,
+            true,
+            par,
+        );
+        Ok((CpuStorage::F32(y), (rows, out).into()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        h: &Tensor,
+        up: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = contiguous(g)?;
+        let scaled = |t: Tensor| {
+            if self.scale == 1.0 {
+                Ok(t)
+            } else {
+                t * self.scale as f64
+            }
+        };
+        // Detached: `h` and `up` are tracked, and a gradient that records a graph would keep
+        // this step's whole forward alive in the optimizer's moments (candle detaches only the
+        // incoming gradient).
+        let (hd, upd) = (h.detach(), up.detach());
+        // Only what is upstream of a Var: the first layer's input and a frozen factor need none.
+        let dx = x.track_op().then(|| g.matmul(&self.w)).transpose()?;
+        let dh = h.track_op().then(|| scaled(g.matmul(&upd)?)).transpose()?;
+        let dup = up
+            .track_op()
+            .then(|| scaled(g.t()?.matmul(&hd)?))
+            .transpose()?;
+        Ok((dx, dh, dup))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Max |a - b| / (1 + max |b|): relative to the reference's scale.
+    fn rel(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
+        let m = b.abs().unwrap().flatten_all().unwrap();
+        let d = d.max(0).unwrap().to_scalar::<f32>().unwrap();
+        d / (1.0 + m.max(0).unwrap().to_scalar::<f32>().unwrap())
+    }
+
+    fn randn(shape: &[usize], seed_shift: f32) -> Tensor {
+        Tensor::randn(seed_shift, 1f32, shape, &Device::Cpu).unwrap()
+    }
+
+    /// Runs `f` on Vars made from `inputs` under a loss with structure (a weighted sum through
+    /// tanh), returning the output and each input's gradient.
+    fn value_and_grads(
+        inputs: &[Tensor],
+        f: &dyn Fn(&[Tensor]) -> Tensor,
+    ) -> (Tensor, Vec<Tensor>) {
+        let vars: Vec<Var> = inputs
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let y = f(&ts);
+        let weights = Tensor::arange(0f32, y.elem_count() as f32, &Device::Cpu)
+            .unwrap()
+            .reshape(y.shape())
+            .unwrap()
+            .affine(0.01, -0.3)
+            .unwrap();
+        let loss = (y.tanh().unwrap() * weights).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let gs = ts
+            .iter()
+            .map(|t| grads.get(t).expect("no gradient").clone())
+            .collect();
+        (y, gs)
+    }
+
+    fn check(
+        name: &str,
+        inputs: &[Tensor],
+        fused: &dyn Fn(&[Tensor]) -> Tensor,
+        composed: &dyn Fn(&[Tensor]) -> Tensor,
+    ) {
+        let (yf, gf) = value_and_grads(inputs, fused);
+        let (yc, gc) = value_and_grads(inputs, composed);
+        assert_eq!(yf.dims(), yc.dims(), "{name}: shape");
+        let e = rel(&yf, &yc);
+        assert!(e < 1e-6, "{name}: forward differs by {e}");
+        for (i, (a, b)) in gf.iter().zip(&gc).enumerate() {
+            let e = rel(a, b);
+            assert!(e < 1e-6, "{name}: gradient of input {i} differs by {e}");
+            assert!(
+                b.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            );
+        }
+    }
+
+    #[test]
+    fn rms_norm_matches_the_composed_op_with_gradients_for_x_and_w() {
+        // 300 rows: more than one rayon task, and rows of an odd length.
+        let (x, w) = (randn(&[3, 100, 37], 0.2), randn(&[37], 1.0));
+        check(
+            "rms_norm",
+            &[x, w],
+            &|t| rms_norm(&t[0], &t[1], 1e-5).unwrap(),
+            &|t| candle_nn::ops::rms_norm_slow(&t[0], &t[1], 1e-5).unwrap(),
+        );
+    }
+
+    #[test]
+    fn rope_matches_rope_slow_and_its_backward_is_the_inverse_rotation() {
+        let x = randn(&[2, 3, 7, 8], 0.0);
+        let (cos, sin) = (randn(&[7, 4], 0.0), randn(&[7, 4], 0.0));
+        check("rope", &[x], &|t| rope(&t[0], &cos, &sin).unwrap(), &|t| {
+            candle_nn::rotary_emb::rope_slow(&t[0], &cos, &sin).unwrap()
+        });
+    }
+
+    #[test]
+    fn silu_mul_matches_silu_times_u_with_both_gradients() {
+        let (g, u) = (randn(&[4, 50, 96], 0.0), randn(&[4, 50, 96], 0.5));
+        check(
+            "silu_mul",
+            &[g, u],
+            &|t| silu_mul(&t[0], &t[1]).unwrap(),
+            &|t| (t[0].silu().unwrap() * &t[1]).unwrap(),
+        );
+    }
+
+    #[test]
+    fn attention_matches_the_composed_heads_with_gradients_for_q_k_and_v() {
+        let dev = Device::Cpu;
+        // Grouped heads (6 query heads over 2 kv heads), two sequences, 2 cached positions.
+        let (b, h, kv, t, past, d) = (2, 6, 2, 5, 2, 8);
+        let s = past + t;
+        let q = randn(&[b, h, t, d], 0.0);
+        let (k, v) = (randn(&[b, kv, s, d], 0.1), randn(&[b, kv, s, d], -0.2));
+        let mask: Vec<f32> = (0..t)
+            .flat_map(|i| (0..s).map(move |j| if j > past + i { f32::NEG_INFINITY } else { 0.0 }))
+            .collect();
+        let mask = Tensor::from_vec(mask, (t, s), &dev).unwrap();
+        let repeat = |x: &Tensor| {
+            x.unsqueeze(2)
+                .unwrap()
+                .expand((b, kv, h / kv, s, d))
+                .unwrap()
+                .reshape((b, h, s, d))
+                .unwrap()
+        };
+        let composed = |v_: &[Tensor], masked: bool| {
+            let (k, v) = (repeat(&v_[1]), repeat(&v_[2]));
+            let mut sc = (v_[0].matmul(&k.t().unwrap()).unwrap() * 0.3).unwrap();
+            if masked {
+                sc = sc.broadcast_add(&mask).unwrap();
+            }
+            let p = candle_nn::ops::softmax(&sc, candle_core::D::Minus1).unwrap();
+            p.matmul(&v).unwrap()
+        };
+        check(
+            "causal attention",
+            &[q.clone(), k.clone(), v.clone()],
+            &|v_| attention(&v_[0], &v_[1], &v_[2], 0.3, Some(past)).unwrap(),
+            &|v_| composed(v_, true),
+        );
+        check(
+            "attention",
+            &[q, k, v],
+            &|v_| attention(&v_[0], &v_[1], &v_[2], 0.3, None).unwrap(),
+            &|v_| composed(v_, false),
+        );
+    }
+
+    #[test]
+    fn lora_linear_gradients_record_no_graph() {
+        let v = |t: Tensor| Var::from_tensor(&t).unwrap();
+        let (x, h, up) = (
+            v(randn(&[5, 6], 0.0)),
+            v(randn(&[5, 2], 0.0)),
+            v(randn(&[3, 2], 0.0)),
+        );
+        let y = lora_linear(&x, &randn(&[3, 6], 0.0), &h, &up, 1.0).unwrap();
+        let grads = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        for t in [&x, &h, &up] {
+            assert!(
+                !grads.get(t).unwrap().track_op(),
+                "a gradient keeps its graph"
+            );
+        }
+    }
+
+    #[test]
+    fn lora_linear_matches_the_composed_projection_with_gradients_for_x_h_and_up() {
+        let (x, h, up) = (
+            randn(&[37, 24], 0.0),
+            randn(&[37, 4], 0.3),
+            randn(&[16, 4], -0.1),
+        );
+        let w = randn(&[16, 24], 0.0);
+        for scale in [1.0, 2.5] {
+            check(
+                "lora_linear",
+                &[x.clone(), h.clone(), up.clone()],
+                &|t| lora_linear(&t[0], &w, &t[1], &t[2], scale as f32).unwrap(),
+                &|t| {
+                    let delta = (t[1].matmul(&t[2].t().unwrap()).unwrap() * scale).unwrap();
+                    (t[0].matmul(&w.t().unwrap()).unwrap() + delta).unwrap()
+                },
+            );
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_with_the_op_name() {
+        let x = randn(&[2, 3, 4], 0.0);
+        let e = rms_norm(&x, &randn(&[5], 0.0), 1e-5)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("fused-rms-norm") && e.contains("weight has 5"),
+            "{e}"
+        );
+        let e = rope(&x, &randn(&[3, 2], 0.0), &randn(&[3, 2], 0.0))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("fused-rope"), "{e}");
+        let e = silu_mul(&x, &randn(&[2, 3, 5], 0.0))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("differ"), "{e}");
+        let f64x = x.to_dtype(candle_core::DType::F64).unwrap();
+        assert!(!supported(&f64x));
+        let f64w = randn(&[4], 1.0).to_dtype(candle_core::DType::F64).unwrap();
+        let e = rms_norm(&f64x, &f64w, 1e-5).unwrap_err().to_string();
+        assert!(e.contains("f32 only"), "{e}");
+        let q = randn(&[1, 3, 4, 8], 0.0);
+        let kv = randn(&[1, 2, 4, 8], 0.0);
+        let e = attention(&q, &kv, &kv, 1.0, None).unwrap_err().to_string();
+        assert!(
+            e.contains("fused-attention") && e.contains("does not fit"),
+            "{e}"
+        );
+    }
+}
