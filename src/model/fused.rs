@@ -50,18 +50,26 @@ fn same_shape(a: &Layout, b: &Layout, op: &str) -> Result<()> {
     Ok(())
 }
 
-/// `out[row] = f(row index, inputs' rows)` over rows of `n`, in parallel.
-fn map_rows<const K: usize>(
-    ins: [&[f32]; K],
-    n: usize,
+/// An op over same-shaped contiguous f32 inputs that maps each last-dim row on its own:
+/// `out[row] = f(row index, the inputs' rows)`, rows in parallel, the output of their shape.
+fn rowwise<const K: usize>(
+    op: &str,
+    ins: [(&CpuStorage, &Layout); K],
     f: impl Fn(usize, [&[f32]; K], &mut [f32]) + Sync,
-) -> Vec<f32> {
-    let mut out = vec![0f32; ins[0].len()];
+) -> Result<(CpuStorage, Shape)> {
+    let layout = ins[0].1;
+    let n = last_dim(layout, op)?;
+    let mut rows = [&[][..]; K];
+    for (row, (s, l)) in rows.iter_mut().zip(ins) {
+        same_shape(layout, l, op)?;
+        *row = slice(s, l, op)?;
+    }
+    let mut out = vec![0f32; rows[0].len()];
     out.par_chunks_mut(n)
         .enumerate()
         .with_min_len(rows_per_task(n))
-        .for_each(|(r, o)| f(r, ins.map(|x| &x[r * n..(r + 1) * n]), o));
-    out
+        .for_each(|(r, o)| f(r, rows.map(|x| &x[r * n..(r + 1) * n]), o));
+    Ok((CpuStorage::F32(out), layout.shape().clone()))
 }
 
 fn contiguous(t: &Tensor) -> Result<Tensor> {
@@ -103,19 +111,14 @@ impl CustomOp2 for RmsNorm {
         w: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let n = last_dim(xl, self.name())?;
-        let (x, w) = (
-            slice(x, xl, self.name())?,
-            norm_weight(w, wl, n, self.name())?,
-        );
+        let w = norm_weight(w, wl, last_dim(xl, self.name())?, self.name())?;
         let eps = self.eps;
-        let y = map_rows([x], n, |_, [x], y| {
+        rowwise(self.name(), [(x, xl)], |_, [x], y| {
             let d = rms_denominator(x, eps);
             for ((y, x), w) in y.iter_mut().zip(x).zip(w) {
                 *y = x / d * w;
             }
-        });
-        Ok((CpuStorage::F32(y), xl.shape().clone()))
+        })
     }
 
     fn bwd(
@@ -156,20 +159,17 @@ impl CustomOp3 for RmsNormGradX {
         g: &CpuStorage,
         gl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        same_shape(xl, gl, self.name())?;
         let n = last_dim(xl, self.name())?;
-        let (x, g) = (slice(x, xl, self.name())?, slice(g, gl, self.name())?);
         let w = norm_weight(w, wl, n, self.name())?;
         let eps = self.eps;
-        let dx = map_rows([x, g], n, |_, [x, g], dx| {
+        rowwise(self.name(), [(x, xl), (g, gl)], |_, [x, g], dx| {
             let d = rms_denominator(x, eps);
             let dot: f32 = x.iter().zip(g).zip(w).map(|((x, g), w)| g * w * x).sum();
             let c = dot / (d * d * n as f32);
             for (((dx, x), g), w) in dx.iter_mut().zip(x).zip(g).zip(w) {
                 *dx = (g * w - x * c) / d;
             }
-        });
-        Ok((CpuStorage::F32(dx), xl.shape().clone()))
+        })
     }
 }
 
@@ -264,10 +264,9 @@ impl CustomOp3 for Rope {
                 cl.dims()
             )
         }
-        let x = slice(x, xl, self.name())?;
         let (cos, sin) = (slice(cos, cl, self.name())?, slice(sin, sl, self.name())?);
         let sign = if self.inverse { -1.0 } else { 1.0 };
-        let y = map_rows([x], d, |r, [x], y| {
+        rowwise(self.name(), [(x, xl)], |r, [x], y| {
             let pos = r % t;
             let (c, s) = (&cos[pos * half..][..half], &sin[pos * half..][..half]);
             let (x1, x2) = x.split_at(half);
@@ -277,8 +276,7 @@ impl CustomOp3 for Rope {
                 y1[j] = x1[j] * c[j] - x2[j] * s;
                 y2[j] = x2[j] * c[j] + x1[j] * s;
             }
-        });
-        Ok((CpuStorage::F32(y), xl.shape().clone()))
+        })
     }
 
     fn bwd(
@@ -322,16 +320,12 @@ impl CustomOp2 for SiluMul {
         u: &CpuStorage,
         ul: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        same_shape(gl, ul, self.name())?;
-        let n = last_dim(gl, self.name())?;
-        let (g, u) = (slice(g, gl, self.name())?, slice(u, ul, self.name())?);
-        let y = map_rows([g, u], n, |_, [g, u], y| {
+        rowwise(self.name(), [(g, gl), (u, ul)], |_, [g, u], y| {
             for ((y, g), u) in y.iter_mut().zip(g).zip(u) {
                 // candle's silu: v / (1 + exp(-v)).
                 *y = g / (1.0 + (-g).exp()) * u;
             }
-        });
-        Ok((CpuStorage::F32(y), gl.shape().clone()))
+        })
     }
 
     fn bwd(
@@ -373,27 +367,21 @@ impl CustomOp3 for SiluMulGrad {
         dy: &CpuStorage,
         dl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        same_shape(gl, ul, self.name())?;
-        same_shape(gl, dl, self.name())?;
-        let n = last_dim(gl, self.name())?;
-        let name = self.name();
-        let (g, u, dy) = (
-            slice(g, gl, name)?,
-            slice(u, ul, name)?,
-            slice(dy, dl, name)?,
-        );
         let wrt_gate = self.wrt_gate;
-        let out = map_rows([g, u, dy], n, |_, [g, u, dy], out| {
-            for (((o, g), u), dy) in out.iter_mut().zip(g).zip(u).zip(dy) {
-                let s = sigmoid(*g);
-                *o = if wrt_gate {
-                    dy * u * s * (1.0 + g * (1.0 - s))
-                } else {
-                    dy * g * s
-                };
-            }
-        });
-        Ok((CpuStorage::F32(out), gl.shape().clone()))
+        rowwise(
+            self.name(),
+            [(g, gl), (u, ul), (dy, dl)],
+            |_, [g, u, dy], out| {
+                for (((o, g), u), dy) in out.iter_mut().zip(g).zip(u).zip(dy) {
+                    let s = sigmoid(*g);
+                    *o = if wrt_gate {
+                        dy * u * s * (1.0 + g * (1.0 - s))
+                    } else {
+                        dy * g * s
+                    };
+                }
+            },
+        )
     }
 }
 
@@ -439,7 +427,11 @@ struct Dims {
 }
 
 impl Dims {
-    fn of(ql: &Layout, kl: &Layout, vl: &Layout, op: &str) -> Result<Self> {
+    /// The sizes of `[q, k, v]`, checked, and their data.
+    fn read<'a>(
+        [(q, ql), (k, kl), (v, vl)]: [(&'a CpuStorage, &Layout); 3],
+        op: &str,
+    ) -> Result<(Self, [&'a [f32]; 3])> {
         let (&[b, h, t, d], &[kb, kv, s, kd]) = (ql.dims(), kl.dims()) else {
             bail!(
                 "{op}: q and k must be 4-D, got {:?} and {:?}",
@@ -451,7 +443,8 @@ impl Dims {
         if kb != b || kd != d || kv == 0 || h % kv != 0 || t == 0 || s == 0 {
             bail!("{op}: q {:?} does not fit k/v {:?}", ql.dims(), kl.dims())
         }
-        Ok(Self { b, h, kv, t, s, d })
+        let data = [slice(q, ql, op)?, slice(k, kl, op)?, slice(v, vl, op)?];
+        Ok((Self { b, h, kv, t, s, d }, data))
     }
 
     /// The kv head that query head `qh` (counted over batch and heads) reads.
@@ -550,14 +543,8 @@ impl CustomOp3 for Attention {
         v: &CpuStorage,
         vl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let dims = Dims::of(ql, kl, vl, self.name())?;
+        let (dims, [q, k, v]) = Dims::read([(q, ql), (k, kl), (v, vl)], self.name())?;
         let Dims { t, s, d, .. } = dims;
-        let name = self.name();
-        let (q, k, v) = (
-            slice(q, ql, name)?,
-            slice(k, kl, name)?,
-            slice(v, vl, name)?,
-        );
         let mut out = vec![0f32; q.len()];
         out.par_chunks_mut(t * d).enumerate().for_each_init(
             || vec![0f32; t * s],
@@ -624,14 +611,9 @@ impl CustomOp3 for AttentionGrad {
         v: &CpuStorage,
         vl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let dims = Dims::of(ql, kl, vl, self.name())?;
+        let (dims, [q, k, v]) = Dims::read([(q, ql), (k, kl), (v, vl)], self.name())?;
         let Dims { b, h, kv, t, s, d } = dims;
         let name = self.name();
-        let (q, k, v) = (
-            slice(q, ql, name)?,
-            slice(k, kl, name)?,
-            slice(v, vl, name)?,
-        );
         let (storage, gl) = self.grad.storage_and_layout();
         let candle_core::Storage::Cpu(g) = &*storage else {
             bail!("{name}: the gradient is not on the CPU")
