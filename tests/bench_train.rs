@@ -54,7 +54,14 @@ fn bench_train_runs_and_engines_agree_on_the_first_loss() {
     assert_eq!(kernels, first(&composed[1]));
     assert_eq!(r["litevla"]["step_seconds"].as_array().unwrap().len(), 2);
     assert!(r["litevla"]["peak_rss_bytes"].as_u64().unwrap() > 0);
+    // The default 3 timed vision forwards.
+    assert_eq!(r["vision_seconds"].as_array().unwrap().len(), 3);
+    assert!(r["vision_median_s"].as_f64().unwrap() > 0.0);
     if python.is_some() {
+        // The vision tower + connector of both engines on the same pixels (the fused attention
+        // at inference against transformers').
+        let diff = r["torch"]["vision_max_abs_diff"].as_f64().unwrap();
+        assert!(diff < 1e-4, "features differ by {diff}");
         let theirs = first(&r["torch"]);
         assert!(
             (ours - theirs).abs() < 1e-4,

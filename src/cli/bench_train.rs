@@ -21,8 +21,8 @@ pub struct BenchTrainArgs {
     /// Untimed steps first.
     #[arg(long, default_value_t = 2)]
     pub warmup: usize,
-    /// Also time the step with candle's composed ops: norm, softmax, RoPE and SwiGLU composed
-    /// (the step before the fused kernels), then the frozen matmul composed too.
+    /// Also time the step with candle's composed ops: norm, attention, RoPE, SwiGLU and the LoRA
+    /// projection composed (the step before the fused kernels), then the frozen matmul too.
     #[arg(long)]
     pub compare_composed: bool,
     /// Timed vision tower + connector forwards per engine (the feature cache's inference

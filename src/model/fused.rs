@@ -1,13 +1,14 @@
-//! Differentiable fused CPU kernels for training (f32, contiguous rows): RMSNorm, attention
-//! (scores, causal mask, softmax and the weighted values in one op), RoPE, SwiGLU's
-//! `silu(g) * u` and a LoRA projection (frozen weight plus delta).
+//! Differentiable fused CPU kernels (f32, contiguous rows): RMSNorm, attention (scores, causal
+//! mask, softmax and the weighted values in one op), RoPE, SwiGLU's `silu(g) * u` and a LoRA
+//! projection (frozen weight plus delta). Training takes all of them; inference takes the
+//! attention (ops.rs says which op runs where).
 //!
 //! candle's fused kernels record no backward pass (ops.rs), so training used to compose each
-//! of these from 4 to 12 element-wise ops: each one a fresh buffer, a pass over memory and a
-//! backward node, all on one thread (candle's element-wise maps are serial), while the other
-//! core spun waiting for the next matmul (docs/train-bench.md's profile). Here each op is one
-//! pass with its rows split over rayon's pool, and its backward is another fused kernel.
-//! `tests` checks values and gradients against the composed ops (within 1e-6 relative).
+//! of these from several element-wise ops: each one a fresh buffer, a pass over memory and a
+//! backward node, and the graph kept every intermediate alive until the backward pass, read or
+//! not. Here each op is one pass with its rows split over rayon's pool, its backward is another
+//! fused kernel, and it keeps only its inputs. `tests` checks values and gradients against the
+//! composed ops (within 1e-6 relative).
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
@@ -72,15 +73,11 @@ fn rowwise<const K: usize>(
     Ok((CpuStorage::F32(out), layout.shape().clone()))
 }
 
-fn contiguous(t: &Tensor) -> Result<Tensor> {
-    t.contiguous()
-}
-
 // ---- RMSNorm --------------------------------------------------------------------------------
 
 /// `x / sqrt(mean(x^2) + eps) * w` over the last dim, as `candle_nn::ops::rms_norm_slow`.
 pub fn rms_norm(x: &Tensor, w: &Tensor, eps: f32) -> Result<Tensor> {
-    contiguous(x)?.apply_op2(&contiguous(w)?, RmsNorm { eps })
+    x.contiguous()?.apply_op2(&w.contiguous()?, RmsNorm { eps })
 }
 
 struct RmsNorm {
@@ -128,7 +125,7 @@ impl CustomOp2 for RmsNorm {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let g = contiguous(g)?;
+        let g = g.contiguous()?;
         let dx = x.apply_op3_no_bwd(w, &g, &RmsNormGradX { eps: self.eps })?;
         // A frozen norm (LoRA) needs no weight gradient; pretraining's Var weights do.
         let dw = if w.track_op() {
@@ -224,9 +221,9 @@ impl CustomOp2 for RmsNormGradW {
 /// Rotate-half RoPE on `(batch, heads, seq, head_dim)` with `cos`/`sin` of `(seq, head_dim/2)`,
 /// as `candle_nn::rotary_emb::rope_slow`.
 pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    contiguous(x)?.apply_op3(
-        &contiguous(cos)?,
-        &contiguous(sin)?,
+    x.contiguous()?.apply_op3(
+        &cos.contiguous()?,
+        &sin.contiguous()?,
         Rope { inverse: false },
     )
 }
@@ -290,7 +287,7 @@ impl CustomOp3 for Rope {
         let inverse = Rope {
             inverse: !self.inverse,
         };
-        let dx = contiguous(g)?.apply_op3_no_bwd(cos, sin, &inverse)?;
+        let dx = g.contiguous()?.apply_op3_no_bwd(cos, sin, &inverse)?;
         Ok((Some(dx), None, None))
     }
 }
@@ -299,7 +296,7 @@ impl CustomOp3 for Rope {
 
 /// `silu(g) * u`, the Llama MLP's gate, as `g.silu()? * u`.
 pub fn silu_mul(g: &Tensor, u: &Tensor) -> Result<Tensor> {
-    contiguous(g)?.apply_op2(&contiguous(u)?, SiluMul)
+    g.contiguous()?.apply_op2(&u.contiguous()?, SiluMul)
 }
 
 struct SiluMul;
@@ -335,7 +332,7 @@ impl CustomOp2 for SiluMul {
         _res: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dy = contiguous(dy)?;
+        let dy = dy.contiguous()?;
         let grad = |wrt_gate| {
             if (if wrt_gate { g } else { u }).track_op() {
                 g.apply_op3_no_bwd(u, &dy, &SiluMulGrad { wrt_gate })
@@ -403,9 +400,9 @@ pub fn attention(
     scale: f32,
     causal: Option<usize>,
 ) -> Result<Tensor> {
-    contiguous(q)?.apply_op3(
-        &contiguous(k)?,
-        &contiguous(v)?,
+    q.contiguous()?.apply_op3(
+        &k.contiguous()?,
+        &v.contiguous()?,
         Attention { scale, causal },
     )
 }
@@ -580,7 +577,7 @@ impl CustomOp3 for Attention {
                 scale: self.scale,
                 causal: self.causal,
             },
-            grad: contiguous(grad)?,
+            grad: grad.contiguous()?,
         };
         let packed = q.apply_op3_no_bwd(k, v, &op)?;
         let (nq, nk) = (q.elem_count(), k.elem_count());
@@ -680,14 +677,15 @@ impl CustomOp3 for AttentionGrad {
 /// `x @ w.T + scale * h @ up.T` for 2-D `x` (rows, in), a frozen `w` (out, in), the adapter's
 /// rank-r activations `h` (rows, r) and its up factor `up` (out, r): a LoRA projection in one
 /// op. The composed form keeps the frozen output and the delta alive until the backward pass,
-/// two (rows, out) tensors per adapted projection that the backward never reads (the 256M's
-/// batch-4 fine-tune held 5.8 GB of them); this op keeps only its inputs.
+/// two (rows, out) tensors per adapted projection that the backward never reads; this op keeps
+/// only its inputs.
 pub fn lora_linear(x: &Tensor, w: &Tensor, h: &Tensor, up: &Tensor, scale: f32) -> Result<Tensor> {
     let op = LoraLinear {
-        w: contiguous(w)?,
+        w: w.contiguous()?,
         scale,
     };
-    contiguous(x)?.apply_op3(&contiguous(h)?, &contiguous(up)?, op)
+    x.contiguous()?
+        .apply_op3(&h.contiguous()?, &up.contiguous()?, op)
 }
 
 struct LoraLinear {
@@ -773,7 +771,7 @@ impl CustomOp3 for LoraLinear {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = contiguous(g)?;
+        let g = g.contiguous()?;
         let scaled = |t: Tensor| {
             if self.scale == 1.0 {
                 Ok(t)
@@ -809,8 +807,8 @@ mod tests {
         d / (1.0 + m.max(0).unwrap().to_scalar::<f32>().unwrap())
     }
 
-    fn randn(shape: &[usize], seed_shift: f32) -> Tensor {
-        Tensor::randn(seed_shift, 1f32, shape, &Device::Cpu).unwrap()
+    fn randn(shape: &[usize], mean: f32) -> Tensor {
+        Tensor::randn(mean, 1f32, shape, &Device::Cpu).unwrap()
     }
 
     /// Runs `f` on Vars made from `inputs` under a loss with structure (a weighted sum through
@@ -900,45 +898,20 @@ mod tests {
 
     #[test]
     fn attention_matches_the_composed_heads_with_gradients_for_q_k_and_v() {
-        let dev = Device::Cpu;
+        use crate::model::ops::{composed_attention, Mode};
         // Grouped heads (6 query heads over 2 kv heads), two sequences, 2 cached positions.
         let (b, h, kv, t, past, d) = (2, 6, 2, 5, 2, 8);
         let s = past + t;
         let q = randn(&[b, h, t, d], 0.0);
         let (k, v) = (randn(&[b, kv, s, d], 0.1), randn(&[b, kv, s, d], -0.2));
-        let mask: Vec<f32> = (0..t)
-            .flat_map(|i| (0..s).map(move |j| if j > past + i { f32::NEG_INFINITY } else { 0.0 }))
-            .collect();
-        let mask = Tensor::from_vec(mask, (t, s), &dev).unwrap();
-        let repeat = |x: &Tensor| {
-            x.unsqueeze(2)
-                .unwrap()
-                .expand((b, kv, h / kv, s, d))
-                .unwrap()
-                .reshape((b, h, s, d))
-                .unwrap()
-        };
-        let composed = |v_: &[Tensor], masked: bool| {
-            let (k, v) = (repeat(&v_[1]), repeat(&v_[2]));
-            let mut sc = (v_[0].matmul(&k.t().unwrap()).unwrap() * 0.3).unwrap();
-            if masked {
-                sc = sc.broadcast_add(&mask).unwrap();
-            }
-            let p = candle_nn::ops::softmax(&sc, candle_core::D::Minus1).unwrap();
-            p.matmul(&v).unwrap()
-        };
-        check(
-            "causal attention",
-            &[q.clone(), k.clone(), v.clone()],
-            &|v_| attention(&v_[0], &v_[1], &v_[2], 0.3, Some(past)).unwrap(),
-            &|v_| composed(v_, true),
-        );
-        check(
-            "attention",
-            &[q, k, v],
-            &|v_| attention(&v_[0], &v_[1], &v_[2], 0.3, None).unwrap(),
-            &|v_| composed(v_, false),
-        );
+        for causal in [Some(past), None] {
+            check(
+                &format!("attention, causal {causal:?}"),
+                &[q.clone(), k.clone(), v.clone()],
+                &|v_| attention(&v_[0], &v_[1], &v_[2], 0.3, causal).unwrap(),
+                &|v_| composed_attention(&v_[0], &v_[1], &v_[2], 0.3, causal, Mode::Train).unwrap(),
+            );
+        }
     }
 
     #[test]

@@ -172,20 +172,16 @@ impl Dropout {
 pub(crate) struct LoraLayer {
     a: Var,
     b: Var,
-    /// alpha / r
-    pub scale: f64,
+    scale: f64,
     dropout: Arc<Dropout>,
 }
 
 impl LoraLayer {
-    /// `A(dropout(x))`: the adapter's rank-r activations, for `x` of any rank >= 2.
-    pub fn down(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        super::ops::linear(&self.dropout.apply(x)?, self.a.as_tensor(), None)
-    }
-
-    /// `B` (out, r), which maps [`Self::down`]'s activations to the projection's output.
-    pub fn up(&self) -> &Tensor {
-        self.b.as_tensor()
+    /// The adapted projection `x @ w.T (+ b) + (alpha/r) B(A(dropout(x)))`, for `x` of any
+    /// rank >= 2.
+    pub fn apply(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> candle_core::Result<Tensor> {
+        let h = super::ops::linear(&self.dropout.apply(x)?, self.a.as_tensor(), None)?;
+        super::ops::lora_linear(x, w, b, &h, self.b.as_tensor(), self.scale)
     }
 }
 
@@ -453,7 +449,7 @@ fn module_rng(seed: u64, module: &str) -> ChaCha8Rng {
 mod tests {
     use super::*;
     use crate::model::smolvlm::tests::{loss, micro_config, random_varmap_model};
-    use crate::model::{ops, Mode};
+    use crate::model::Mode;
     use candle_core::DType;
 
     #[test]
@@ -590,9 +586,7 @@ mod tests {
             &Device::Cpu,
         )
         .unwrap();
-        let delta = |l: LoraLayer| {
-            ops::lora_linear(&x, &zero, None, &l.down(&x).unwrap(), l.up(), l.scale).unwrap()
-        };
+        let delta = |l: LoraLayer| l.apply(&x, &zero, None).unwrap();
         let (d1, d2) = (delta(layer(&ad, 2.0)), delta(layer(&ad, 4.0)));
         let manual = (x.matmul(&ad.params[0].a.t().unwrap()).unwrap())
             .matmul(&ad.params[0].b.t().unwrap())

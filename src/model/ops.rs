@@ -57,6 +57,19 @@ pub fn attention(
     if FUSED.load(Ordering::Relaxed) && fused::supported(q) {
         return fused::attention(q, k, v, scale as f32, causal);
     }
+    composed_attention(q, k, v, scale, causal, mode)
+}
+
+/// [`attention`] from candle's ops: other devices, and the reference the fused kernel is
+/// tested against.
+pub(crate) fn composed_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: Option<usize>,
+    mode: Mode,
+) -> Result<Tensor> {
     let rep = q.dim(1)? / k.dim(1)?;
     let k = repeat_kv(k, rep)?.contiguous()?;
     let v = repeat_kv(v, rep)?.contiguous()?;
@@ -116,23 +129,33 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor, mode: Mode) -> Result<Tensor
 /// A frozen `w` (no Var upstream) goes through [`FrozenMatmul`], so training pays for the
 /// input gradient only.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let dims = x.dims().to_vec();
+    on_rows(x, w, b, |x2| {
+        let frozen = FROZEN_MATMUL.load(Ordering::Relaxed);
+        if frozen && !w.track_op() && x2.track_op() && x2.device().is_cpu() {
+            x2.apply_op2(&w.t()?, FrozenMatmul)
+        } else {
+            x2.matmul(&w.t()?)
+        }
+    })
+}
+
+/// `f(x as (rows, in))` plus the bias, back in `x`'s leading shape with `w`'s `out` columns.
+fn on_rows(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    f: impl FnOnce(&Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let mut dims = x.dims().to_vec();
     let in_dim = *dims.last().expect("rank >= 1");
     let rows: usize = dims[..dims.len() - 1].iter().product();
-    let x2 = x.reshape((rows, in_dim))?;
-    let frozen = FROZEN_MATMUL.load(Ordering::Relaxed);
-    let y = if frozen && !w.track_op() && x2.track_op() && x2.device().is_cpu() {
-        x2.apply_op2(&w.t()?, FrozenMatmul)?
-    } else {
-        x2.matmul(&w.t()?)?
-    };
+    let y = f(&x.reshape((rows, in_dim))?)?;
     let y = match b {
         Some(b) => y.broadcast_add(b)?,
         None => y,
     };
-    let mut out_dims = dims;
-    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
-    y.reshape(out_dims)
+    *dims.last_mut().expect("rank >= 1") = w.dim(0)?;
+    y.reshape(dims)
 }
 
 /// Which of our own training kernels are on: [`FrozenMatmul`] and the [`fused`] ops. Both are
@@ -164,18 +187,10 @@ pub fn lora_linear(
         };
         return linear(x, w, b)? + delta;
     }
-    let dims = x.dims().to_vec();
-    let rows: usize = dims[..dims.len() - 1].iter().product();
-    let x2 = x.reshape((rows, x.dim(D::Minus1)?))?;
-    let h2 = h.reshape((rows, h.dim(D::Minus1)?))?;
-    let y = fused::lora_linear(&x2, w, &h2, up, scale as f32)?;
-    let y = match b {
-        Some(b) => y.broadcast_add(b)?,
-        None => y,
-    };
-    let mut out_dims = dims;
-    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
-    y.reshape(out_dims)
+    on_rows(x, w, b, |x2| {
+        let h2 = h.reshape((x2.dim(0)?, h.dim(D::Minus1)?))?;
+        fused::lora_linear(x2, w, &h2, up, scale as f32)
+    })
 }
 
 static FROZEN_MATMUL: AtomicBool = AtomicBool::new(true);
@@ -326,9 +341,15 @@ mod tests {
             ),
             (
                 "attention",
+                // Inference is the composed reference here: the fused kernel serves both modes.
                 Box::new(|m| {
                     let x = x.as_tensor();
-                    attention(x, &(x * 0.5).unwrap(), &x.cos().unwrap(), 0.5, Some(0), m).unwrap()
+                    let (k, v) = (&(x * 0.5).unwrap(), &x.cos().unwrap());
+                    match m {
+                        Mode::Infer => composed_attention(x, k, v, 0.5, Some(0), m),
+                        Mode::Train => attention(x, k, v, 0.5, Some(0), m),
+                    }
+                    .unwrap()
                 }),
             ),
             (

@@ -25,7 +25,7 @@ impl LinearW {
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match &self.lora {
-            Some(l) => ops::lora_linear(x, &self.w, self.b.as_ref(), &l.down(x)?, l.up(), l.scale),
+            Some(l) => l.apply(x, &self.w, self.b.as_ref()),
             None => ops::linear(x, &self.w, self.b.as_ref()),
         }
     }

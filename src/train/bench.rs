@@ -148,7 +148,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
                     fused: false,
                     ..ours
                 },
-                "litevla, composed norm/softmax/RoPE/SwiGLU",
+                "litevla, composed norm/attention/RoPE/SwiGLU/LoRA",
             ),
             (
                 Kernels {
