@@ -35,10 +35,11 @@ fn keep_freed_memory() {
 /// candle runs its element-wise maps on a barrier pool of n-1 threads beside the rayon pool of
 /// n threads that the matmuls use, and each barrier worker spins 25,000 times after every op
 /// before it parks. On a small machine those spinning threads take the cores the next matmul
-/// needs: on 2 cores they held a core for a third of a fine-tune step. 2,000 spins (tens of
-/// microseconds) still catch the next element-wise op of a vision forward; measured on the
-/// 256M, 3 interleaved runs each, the step took 1.49-1.64 s at 25,000, 0.95-1.07 s at 0 and
-/// 0.94-0.99 s at 2,000 (docs/train-bench.md). A value the user set is kept.
+/// needs: on 2 cores they held a core for a third of a fine-tune step. Parking at once slows
+/// the vision forward's run of small element-wise ops instead; measured on the 256M, 3
+/// interleaved runs each, the step took 1.49-1.64 s at 25,000, 0.95-1.07 s at 0 and 0.94-0.99
+/// s at 2,000, the vision forward 2.8-3.5, 2.8-3.4 and 2.5-3.2 s (docs/train-bench.md). A
+/// value the user set is kept.
 fn park_idle_candle_workers() {
     const SPIN_LIMIT: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
     if std::env::var_os(SPIN_LIMIT).is_none() {

@@ -779,9 +779,9 @@ impl CustomOp3 for LoraLinear {
                 t * self.scale as f64
             }
         };
-        // Detached: `h` and `up` are tracked, and a gradient that records a graph would keep
-        // this step's whole forward alive in the optimizer's moments (candle detaches only the
-        // incoming gradient).
+        // Detached: `h` and `up` are tracked, and gradients that recorded a graph kept each
+        // step's forward alive after the step (peak RSS grew ~500 MB per step on the 256M;
+        // candle detaches only the incoming gradient).
         let (hd, upd) = (h.detach(), up.detach());
         // Only what is upstream of a Var: the first layer's input and a frozen factor need none.
         let dx = x.track_op().then(|| g.matmul(&self.w)).transpose()?;
