@@ -15,6 +15,8 @@ d,m,contract,steps,lr=sys.argv[1],sys.argv[2],sys.argv[3],int(sys.argv[4]),float
 proc=AutoProcessor.from_pretrained(m); proc.image_processor.size={'longest_edge':256}
 model=Idefics3ForConditionalGeneration.from_pretrained(m)
 cj=json.load(open(contract)); c=cj['codec']; ids=c['token_ids']; R=c['ranges']; nb=c['n_bins']; end=cj['end_token_id']
+# answer position -> dimension (the contract's codec.order, natural when absent)
+order=[cj['action_names'].index(n) for n in c.get('order',cj['action_names'])]
 def tok(v,r):
   x=(v-r['min'])/(r['max']-r['min']); return ids[min(nb-1,max(0,int(x*nb)))]
 def center(t,r): k=ids.index(t); return r['min']+(k+0.5)*(r['max']-r['min'])/nb
@@ -27,7 +29,7 @@ with torch.no_grad():
     msgs=[{"role":"user","content":[{"type":"image"},{"type":"text","text":r['instruction']}]}]
     x=proc(text=proc.apply_chat_template(msgs,add_generation_prompt=True),images=[im],return_tensors='pt')
     vis=model.model.vision_model(pixel_values=x['pixel_values'][0]).last_hidden_state
-    tgt=[tok(r['action'][0],R[0]),tok(r['action'][1],R[1]),end]
+    tgt=[tok(r['action'][d],R[d]) for d in order]+[end]
     ex.append((x['input_ids'][0],vis,tgt,r['action'],r['episode'] in val))
 model.model.vision_model.requires_grad_(False)
 params=[p for n,p in model.named_parameters() if p.requires_grad]
@@ -46,7 +48,7 @@ def evaluate():
   with torch.no_grad():
     err=[];
     for e in va:
-      lg=logits_of(e); t1=int(lg[1].argmax())
+      lg=logits_of(e); t1=int(lg[order.index(1)].argmax())
       err.append(abs(center(t1,R[1])-e[3][1]) if t1 in ids else 1.0)
     return float(np.mean(err))
 ys=np.array([e[3][1] for e in tr]); yv=np.array([e[3][1] for e in va])

@@ -54,11 +54,38 @@ pub(super) fn spec(
             zero_centred(q, n)
         })
         .collect();
+    positions_of(&request.order).map_err(Error::Contract)?;
     Ok(BinSpec {
         n_bins: n,
         ranges,
         token_ids,
+        order: request.order.clone(),
     })
+}
+
+/// Answer position -> dimension index, for an order that names every dimension once.
+fn positions_of(order: &[String]) -> std::result::Result<[usize; DIMS], String> {
+    let mut dims = [0; DIMS];
+    let mut seen = [false; DIMS];
+    let bad = || {
+        format!(
+            "bins codec: order {order:?} must name each of {:?} exactly once",
+            Action::NAMES
+        )
+    };
+    if order.len() != DIMS {
+        return Err(bad());
+    }
+    for (p, name) in order.iter().enumerate() {
+        let d = Action::NAMES
+            .iter()
+            .position(|n| n == name)
+            .filter(|&d| !seen[d])
+            .ok_or_else(bad)?;
+        seen[d] = true;
+        dims[p] = d;
+    }
+    Ok(dims)
 }
 
 /// The smallest widening of `r` (to include 0) for which 0 is the centre of one of `n` equal bins.
@@ -85,6 +112,7 @@ pub(super) fn validate(c: &ActionContract, b: &BinSpec) -> std::result::Result<(
             b.ranges
         ));
     }
+    positions_of(&b.order)?;
     // Every bin must decode to an acceptable command, or a masked answer could be refused.
     for (d, (r, lim)) in b.ranges.iter().zip(&c.limits).enumerate() {
         let m = c.clamp_margin * lim.span();
@@ -105,6 +133,8 @@ pub struct BinCodec {
     contract: ActionContract,
     n: usize,
     ranges: [Interval; DIMS],
+    /// Answer position -> dimension.
+    order: [usize; DIMS],
     token_ids: Vec<u32>,
     bin_of: HashMap<u32, usize>,
     /// Per dimension, the bin whose centre is 0 (up to rounding), which decodes to exactly 0.
@@ -123,6 +153,7 @@ impl BinCodec {
             .clone()
             .try_into()
             .map_err(|_| Error::Contract("bins codec: wrong number of ranges".into()))?;
+        let order = positions_of(&spec.order).map_err(Error::Contract)?;
         let token_ids = spec.token_ids.clone();
         let bin_of = token_ids.iter().enumerate().map(|(i, &t)| (t, i)).collect();
         let mut slots = vec![token_ids.clone(); DIMS];
@@ -130,6 +161,7 @@ impl BinCodec {
         let mut codec = BinCodec {
             n: token_ids.len(),
             ranges,
+            order,
             token_ids,
             bin_of,
             zero_bin: [None; DIMS],
@@ -186,12 +218,14 @@ impl ActionCodec for BinCodec {
     }
 
     fn encode(&self, action: Action) -> Vec<u32> {
-        let mut out: Vec<u32> = action
-            .to_array()
+        let values = action.to_array();
+        let mut out: Vec<u32> = self
+            .order
             .iter()
-            .zip(&self.contract.limits)
-            .enumerate()
-            .map(|(d, (&v, lim))| self.token_ids[self.bin_of_value(d, v.clamp(lim.min, lim.max))])
+            .map(|&d| {
+                let lim = self.contract.limits[d];
+                self.token_ids[self.bin_of_value(d, values[d].clamp(lim.min, lim.max))]
+            })
             .collect();
         out.push(self.contract.end_token_id);
         out
@@ -202,7 +236,7 @@ impl ActionCodec for BinCodec {
             self.bin_of.contains_key(&t)
         })?;
         let mut values = [0.0; DIMS];
-        for (d, t) in body.iter().enumerate() {
+        for (&d, t) in self.order.iter().zip(body) {
             values[d] = self.bin_centre(d, self.bin_of[t]);
         }
         self.contract.apply_limits(values)
@@ -277,6 +311,46 @@ mod tests {
         assert_eq!(t[2], 49279);
         // Without the end token the answer parses too (a generator may drop it).
         assert_eq!(c.parse(&t), c.parse(&t[..2]));
+    }
+
+    #[test]
+    fn an_order_writes_the_dimensions_in_it_and_reads_them_back() {
+        let q = [Interval::new(-0.2, 0.45), Interval::new(-1.0, 1.2)];
+        let req = |order: &[&str]| CodecRequest {
+            n_bins: 64,
+            order: order.iter().map(|s| s.to_string()).collect(),
+            ..Default::default()
+        };
+        let build = |order: &[&str]| {
+            ActionContract::build(&FakeVocab::smolvlm_like(), &req(order), limits(), Some(q))
+        };
+        let natural = BinCodec::new(build(&["linear_x", "angular_z"]).unwrap()).unwrap();
+        let swapped = build(&["angular_z", "linear_x"]).unwrap();
+        assert!(swapped.to_json().contains("\"order\""));
+        // The natural order is left out of the JSON: older contracts compare equal.
+        assert!(!natural.contract().to_json().contains("\"order\""));
+        let swapped = BinCodec::new(swapped).unwrap();
+        let a = Action::from_array([0.3, -0.7]);
+        let (n, s) = (natural.encode(a), swapped.encode(a));
+        assert_eq!((s[0], s[1], s[2]), (n[1], n[0], n[2]));
+        assert_eq!(swapped.parse(&s), natural.parse(&n));
+        assert_ne!(swapped.parse(&n), natural.parse(&n));
+        for bad in [
+            &["angular_z", "angular_z"][..],
+            &["linear_x"],
+            &["linear_x", "yaw"],
+        ] {
+            let e = build(bad).unwrap_err().to_string();
+            assert!(e.contains("exactly once"), "{e}");
+        }
+        let text = CodecRequest {
+            kind: crate::action::CodecKind::Text,
+            ..req(&["angular_z", "linear_x"])
+        };
+        let e = ActionContract::build(&FakeVocab::smolvlm_like(), &text, limits(), None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("text codec: order"), "{e}");
     }
 
     #[test]

@@ -73,6 +73,10 @@ pub struct CodecRequest {
     pub decimals: u32,
     pub end_token: String,
     pub clamp_margin: f32,
+    /// The dimensions in the order the answer writes them (bins codec only). Putting
+    /// `angular_z` first lets the turn rate be read where a pretrained base states where
+    /// things are: at the first answer position (docs/recipes.md).
+    pub order: Vec<String>,
 }
 
 impl Default for CodecRequest {
@@ -85,6 +89,7 @@ impl Default for CodecRequest {
             decimals: 2,
             end_token: DEFAULT_END_TOKEN.into(),
             clamp_margin: 0.1,
+            order: natural_order(),
         }
     }
 }
@@ -97,6 +102,19 @@ pub struct BinSpec {
     pub n_bins: u32,
     pub ranges: Vec<Interval>,
     pub token_ids: Vec<u32>,
+    /// Answer position -> dimension name. Left out of the JSON when it is the natural order,
+    /// so contracts written before it existed still read, and still compare equal.
+    #[serde(default = "natural_order", skip_serializing_if = "is_natural_order")]
+    pub order: Vec<String>,
+}
+
+/// `Action::NAMES`: the order of the contract's own lists.
+pub fn natural_order() -> Vec<String> {
+    Action::NAMES.iter().map(|s| s.to_string()).collect()
+}
+
+fn is_natural_order(order: &[String]) -> bool {
+    order == Action::NAMES
 }
 
 /// The text codec: each dimension as `sign, int_digits digits, '.', decimals digits`, dimensions

@@ -16,6 +16,13 @@ use std::collections::HashMap;
 const SEPARATOR: char = ',';
 
 pub(super) fn spec(vocab: &dyn Vocab, request: &CodecRequest) -> Result<TextSpec> {
+    if request.order != Action::NAMES {
+        return Err(Error::Contract(format!(
+            "text codec: order {:?} is not supported; it writes {:?} in that order",
+            request.order,
+            Action::NAMES
+        )));
+    }
     let id = |s: &str| {
         vocab.token_to_id(s).ok_or_else(|| {
             Error::Contract(format!(
