@@ -87,3 +87,77 @@ fn expert_reports_its_success_rate() {
         assert_eq!(n, 6, "{ext} plots");
     }
 }
+
+#[test]
+fn the_constant_baseline_drives_the_train_splits_median_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let d = data.to_str().unwrap();
+    litevla(&[
+        "data",
+        "synth",
+        "--out",
+        d,
+        "--episodes",
+        "5",
+        "--val-fraction",
+        "0.2",
+    ]);
+    let out = dir.path().join("r");
+    litevla(&[
+        "sim",
+        "--data",
+        d,
+        "--constant-baseline",
+        "--episodes",
+        "4",
+        "--latency-ms",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    // The reference median, read straight from the files: train episodes are those not in val.
+    let splits: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("splits.json")).unwrap()).unwrap();
+    let val: Vec<u64> = splits["val"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    let mut cols = [Vec::new(), Vec::new()];
+    for line in std::fs::read_to_string(data.join("frames.jsonl"))
+        .unwrap()
+        .lines()
+    {
+        let r: serde_json::Value = serde_json::from_str(line).unwrap();
+        if !val.contains(&r["episode"].as_u64().unwrap()) {
+            for (c, v) in cols.iter_mut().zip(r["action"].as_array().unwrap()) {
+                c.push(v.as_f64().unwrap());
+            }
+        }
+    }
+    let median = cols.map(|mut c| {
+        c.sort_by(f64::total_cmp);
+        c[c.len() / 2]
+    });
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sim.json")).unwrap()).unwrap();
+    let names: Vec<&str> = rows
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["policy"].as_str().unwrap())
+        .collect();
+    let want = format!("constant ({:.2} m/s, {:.2} rad/s)", median[0], median[1]);
+    assert_eq!(names, ["expert", want.as_str()]);
+    assert_eq!(rows[1]["summary"]["episodes"], 4);
+
+    // It needs a dataset to take the median of.
+    let bad = Command::new(env!("CARGO_BIN_EXE_litevla"))
+        .args(["sim", "--constant-baseline", "--episodes", "1"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--data"));
+}

@@ -1,8 +1,9 @@
 //! `litevla sim ...`: look at the synthetic world and measure the expert.
 
+use crate::action::Action;
 use crate::sim::{
-    episode_seed, run_episode, sample_episode, summarize, write_trajectory_svg, ExpertDemo,
-    ExpertPolicy, Latency, SimConfig,
+    episode_seed, run_episode, sample_episode, summarize, write_trajectory_svg, ConstantPolicy,
+    ExpertDemo, ExpertPolicy, Latency, SimConfig,
 };
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
@@ -44,6 +45,10 @@ pub struct EvalArgs {
     /// Evaluate in the world this synthesized dataset was made in (its world.toml).
     #[arg(long)]
     data: Option<PathBuf>,
+    /// Also run the constant baseline: the median command of --data's train split, every
+    /// step (the fine-tune's constant baseline, in closed loop). Needs --data.
+    #[arg(long, requires = "data")]
+    constant_baseline: bool,
     /// Master seed of the episodes. The default differs from `data synth`'s, so the worlds
     /// are not the training demonstrations.
     #[arg(long, default_value_t = 1000)]
@@ -110,13 +115,19 @@ pub fn run(a: SimArgs) -> anyhow::Result<ExitCode> {
 
 fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     use crate::sim::eval::Sweep;
-    let cfg = match (&a.world, &a.data) {
-        (Some(w), _) => SimConfig::load(w)?,
-        (None, Some(d)) => {
-            let ds = crate::data::Dataset::open(d)?;
-            SimConfig::of_dataset(d, ds.manifest().camera.width)?
-        }
-        (None, None) => SimConfig::default(),
+    let dataset = a
+        .data
+        .as_deref()
+        .map(crate::data::Dataset::open)
+        .transpose()?;
+    let cfg = match (&a.world, &a.data, &dataset) {
+        (Some(w), _, _) => SimConfig::load(w)?,
+        (None, Some(d), Some(ds)) => SimConfig::of_dataset(d, ds.manifest().camera.width)?,
+        _ => SimConfig::default(),
+    };
+    let constant = match (&dataset, a.constant_baseline) {
+        (Some(ds), true) => Some(constant_baseline(ds)?),
+        _ => None,
     };
     let mut latencies: Vec<Option<u64>> = a.latency_ms.iter().map(|&ms| Some(ms)).collect();
     if a.measured {
@@ -142,13 +153,17 @@ fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
         episodes: a.episodes,
         latencies,
     };
-    let runs = (policies.len() as u64 + 1) * sweep.latencies.len() as u64 * a.episodes;
+    let rows_per_latency = policies.len() as u64 + 1 + constant.is_some() as u64;
+    let runs = rows_per_latency * sweep.latencies.len() as u64 * a.episodes;
     let bar = ProgressBar::new(runs).with_style(
         ProgressStyle::with_template("{msg} {bar:40} {pos}/{len} episodes {elapsed} (eta {eta})")
             .expect("static template"),
     );
     let mut rows = Vec::new();
     sweep.run("expert", &mut ExpertPolicy::new(&cfg), &bar, &mut rows)?;
+    if let Some((name, mut policy)) = constant {
+        sweep.run(&name, &mut policy, &bar, &mut rows)?;
+    }
     for (name, policy) in policies.iter_mut() {
         sweep.run(name, policy.as_mut(), &bar, &mut rows)?;
     }
@@ -157,6 +172,20 @@ fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     print!("{md}");
     println!("report: {}", a.out.display());
     Ok(ExitCode::SUCCESS)
+}
+
+/// The train split's median command as a policy, and its row name.
+fn constant_baseline(ds: &crate::data::Dataset) -> anyhow::Result<(String, ConstantPolicy)> {
+    let actions = ds
+        .rows(crate::data::Split::Train)?
+        .map(|r| r.map(|r| r.record.action))
+        .collect::<crate::Result<Vec<_>>>()?;
+    if actions.is_empty() {
+        bail!("{}: the train split has no frames", ds.root().display());
+    }
+    let [v, w] = crate::data::stats::median_action(&actions);
+    let name = format!("constant ({v:.2} m/s, {w:.2} rad/s)");
+    Ok((name, ConstantPolicy::new(Action::from_array([v, w]))))
 }
 
 fn render(a: RenderArgs) -> anyhow::Result<ExitCode> {

@@ -45,6 +45,17 @@ pub struct ActionStats {
     pub dims: Vec<DimStats>,
 }
 
+/// Per dimension, the upper median of `actions` (`sorted[n / 2]`): the constant command that
+/// minimizes the mean absolute error on them. What the fine-tune's and the closed loop's
+/// constant baselines predict. `actions` must not be empty.
+pub fn median_action(actions: &[Action]) -> [f32; DIMS] {
+    std::array::from_fn(|d| {
+        let mut v: Vec<f32> = actions.iter().map(|a| a.to_array()[d]).collect();
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    })
+}
+
 /// sha256 of a dataset's `frames.jsonl`, hex.
 pub fn frames_digest(root: &Path) -> Result<String> {
     let path = root.join(FRAMES_FILE);

@@ -23,6 +23,7 @@
 //! [`crate::policy::Policy`], or with [`ExpertPolicy`] for the upper bound; then
 //! [`summarize`] and [`write_trajectory_svg`].
 
+mod baseline;
 mod config;
 mod demo;
 mod episode;
@@ -36,6 +37,7 @@ mod runner;
 pub mod synth;
 mod world;
 
+pub use baseline::ConstantPolicy;
 pub use config::{
     CameraConfig, ExpertConfig, RobotConfig, RoomConfig, SimConfig, TaskConfig, TICK_S, WORLD_FILE,
 };

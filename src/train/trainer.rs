@@ -488,12 +488,8 @@ struct Baseline {
 
 impl Baseline {
     fn new(train: &[Example]) -> Self {
-        let mut median = [0.0; DIMS];
-        for (d, m) in median.iter_mut().enumerate() {
-            let mut v: Vec<f32> = train.iter().map(|e| e.action.to_array()[d]).collect();
-            v.sort_by(f32::total_cmp);
-            *m = v[v.len() / 2];
-        }
+        let actions: Vec<Action> = train.iter().map(|e| e.action).collect();
+        let median = crate::data::stats::median_action(&actions);
         let n = train[0].n_target;
         let tokens = (0..n)
             .map(|p| {
