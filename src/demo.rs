@@ -11,7 +11,7 @@ use crate::report::{Page, Tone};
 use crate::runtime::{open_policy, PolicySpec};
 use crate::sim::eval::{Sweep, SweepRow};
 use crate::sim::synth::{synthesize, SynthOptions};
-use crate::sim::{episode_seed, ExpertPolicy, SimConfig};
+use crate::sim::{episode_seed, ConstantPolicy, ExpertPolicy, SimConfig};
 use crate::train::{fine_tune, Recipe};
 use crate::validate::{self, Report};
 use crate::{Error, Result};
@@ -536,7 +536,8 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         )?;
         reports_by_quant.insert(q, read_json::<Report>(&dir.join("report.json"))?);
     }
-    // Closed loop: expert, FP32 and Q4_K_M, on the demo world, held-out seeds.
+    // Closed loop: expert, the constant baseline, FP32 and Q4_K_M, on the demo world,
+    // held-out seeds.
     let sim_dir = reports.join("sim");
     let (q4_text, q4_mmproj) = files[&Quant::Q4KM].clone();
     let sim_params = format!(
@@ -556,10 +557,12 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                 latencies: opts.sim_latencies_ms.iter().map(|&ms| Some(ms)).collect(),
             };
             let sbar = multi.add(ProgressBar::new(
-                3 * opts.sim_episodes * opts.sim_latencies_ms.len() as u64,
+                4 * opts.sim_episodes * opts.sim_latencies_ms.len() as u64,
             ));
             let mut rows = Vec::new();
             sweep.run("expert", &mut ExpertPolicy::new(&world), &sbar, &mut rows)?;
+            let (name, mut constant) = ConstantPolicy::train_median(&ds)?;
+            sweep.run(&name, &mut constant, &sbar, &mut rows)?;
             sweep.run(
                 "fp32 (candle)",
                 open_policy(&reference_spec)?.as_mut(),
@@ -694,6 +697,18 @@ fn table(
             agreement_with_fp32: None,
             gate: None,
             sim_success: success("expert"),
+            latency_ms: None,
+            bytes: None,
+        },
+        TableRow {
+            policy: "constant (train median)".into(),
+            token_accuracy: Some(e.baseline_token_accuracy),
+            mae: Some(e.baseline_mae),
+            baseline_token_accuracy: None,
+            baseline_mae: None,
+            agreement_with_fp32: None,
+            gate: None,
+            sim_success: success("constant"),
             latency_ms: None,
             bytes: None,
         },

@@ -86,7 +86,8 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     // Each stage names the hashes of what it consumed: the exports consumed the merge's output.
     let merged = &m["stages"][3]["outputs"]["checkpoints/demo-merged"];
     assert_eq!(&m["stages"][6]["inputs"]["checkpoints/demo-merged"], merged);
-    // The table: expert, FP32, and the three exports, with sizes, gate verdicts and figures.
+    // The table: expert, the constant baseline, FP32, and the three exports, with sizes, gate
+    // verdicts and figures.
     let table = m["table"].as_array().unwrap();
     let names: Vec<&str> = table
         .iter()
@@ -96,6 +97,7 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         names,
         [
             "expert",
+            "constant (train median)",
             "fp32 (candle, merged)",
             "f32 (llama.cpp)",
             "q8_0 (llama.cpp)",
@@ -103,7 +105,10 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         ]
     );
     assert!(table[0]["sim_success"].as_f64().unwrap() > 0.9);
-    let fp32 = &table[1];
+    // The constant row states the fine-tune's baseline figures and its own closed loop.
+    assert_eq!(table[1]["mae"], table[2]["baseline_mae"]);
+    assert!(table[1]["sim_success"].is_number());
+    let fp32 = &table[2];
     for k in ["token_accuracy", "baseline_token_accuracy"] {
         let v = fp32[k].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&v), "{k} {v}");
@@ -125,11 +130,11 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     assert!(mae <= 0.5 * mae0, "linear_x MAE {mae} vs constant {mae0}");
     every_lora_parameter_moved(&out);
     // The F32 GGUF drives exactly like candle; the gate passes F32 and Q8_0.
-    assert_eq!(table[2]["agreement_with_fp32"].as_f64(), Some(1.0));
-    assert_eq!(table[2]["gate"], true);
+    assert_eq!(table[3]["agreement_with_fp32"].as_f64(), Some(1.0));
     assert_eq!(table[3]["gate"], true);
-    assert!(table[4]["latency_ms"].as_f64().unwrap() > 0.0);
-    let sizes: Vec<u64> = table[2..]
+    assert_eq!(table[4]["gate"], true);
+    assert!(table[5]["latency_ms"].as_f64().unwrap() > 0.0);
+    let sizes: Vec<u64> = table[3..]
         .iter()
         .map(|r| r["bytes"].as_u64().unwrap())
         .collect();
@@ -668,7 +673,8 @@ fn validate_flags_reach_the_gate(tmp: &Path, out: &Path) {
 }
 
 /// `litevla sim` from the command line on the demo's world (`--data`), seed and episode count
-/// at 0 ms reproduces the demo's own rows: the expert, and the two policies given with
+/// at 0 ms reproduces the demo's own rows: the expert, the constant baseline (the median of the
+/// demo data's train split), and the two policies given with
 /// `--policy` (the merged checkpoint in candle, the Q4_K_M GGUF in llama.cpp; the closed loop
 /// runs on simulated time, so both engines are deterministic here).
 fn sim_cli_reproduces_the_demo_rows(tmp: &Path, out: &Path) {
@@ -683,6 +689,7 @@ fn sim_cli_reproduces_the_demo_rows(tmp: &Path, out: &Path) {
         q4.to_str().unwrap(),
         "--data",
         out.join("data/demo").to_str().unwrap(),
+        "--constant-baseline",
         "--episodes",
         "2",
         "--latency-ms",
@@ -702,13 +709,12 @@ fn sim_cli_reproduces_the_demo_rows(tmp: &Path, out: &Path) {
     let cli = json(&report.join("sim.json"));
     let cli = cli.as_array().unwrap();
     let names: Vec<&str> = cli.iter().map(|r| r["policy"].as_str().unwrap()).collect();
-    assert_eq!(
-        names,
-        ["expert", merged.to_str().unwrap(), q4.to_str().unwrap()]
-    );
-    for (row, demo_name) in cli
-        .iter()
-        .zip(["expert", "fp32 (candle)", "q4_k_m (llama.cpp)"])
+    assert_eq!(names[0], "expert");
+    assert!(names[1].starts_with("constant ("), "{names:?}");
+    assert_eq!(names[2..], [merged.to_str().unwrap(), q4.to_str().unwrap()]);
+    for (row, demo_name) in
+        cli.iter()
+            .zip(["expert", names[1], "fp32 (candle)", "q4_k_m (llama.cpp)"])
     {
         let want = demo
             .as_array()

@@ -1,6 +1,5 @@
 //! `litevla sim ...`: look at the synthetic world and measure the expert.
 
-use crate::action::Action;
 use crate::sim::{
     episode_seed, run_episode, sample_episode, summarize, write_trajectory_svg, ConstantPolicy,
     ExpertDemo, ExpertPolicy, Latency, SimConfig,
@@ -126,7 +125,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
         _ => SimConfig::default(),
     };
     let constant = match (&dataset, a.constant_baseline) {
-        (Some(ds), true) => Some(constant_baseline(ds)?),
+        (Some(ds), true) => Some(ConstantPolicy::train_median(ds)?),
         _ => None,
     };
     let mut latencies: Vec<Option<u64>> = a.latency_ms.iter().map(|&ms| Some(ms)).collect();
@@ -172,20 +171,6 @@ fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     print!("{md}");
     println!("report: {}", a.out.display());
     Ok(ExitCode::SUCCESS)
-}
-
-/// The train split's median command as a policy, and its row name.
-fn constant_baseline(ds: &crate::data::Dataset) -> anyhow::Result<(String, ConstantPolicy)> {
-    let actions = ds
-        .rows(crate::data::Split::Train)?
-        .map(|r| r.map(|r| r.record.action))
-        .collect::<crate::Result<Vec<_>>>()?;
-    if actions.is_empty() {
-        bail!("{}: the train split has no frames", ds.root().display());
-    }
-    let [v, w] = crate::data::stats::median_action(&actions);
-    let name = format!("constant ({v:.2} m/s, {w:.2} rad/s)");
-    Ok((name, ConstantPolicy::new(Action::from_array([v, w]))))
 }
 
 fn render(a: RenderArgs) -> anyhow::Result<ExitCode> {
