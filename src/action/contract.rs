@@ -109,7 +109,7 @@ pub struct BinSpec {
 }
 
 /// `Action::NAMES`: the order of the contract's own lists.
-pub fn natural_order() -> Vec<String> {
+fn natural_order() -> Vec<String> {
     Action::NAMES.iter().map(|s| s.to_string()).collect()
 }
 
