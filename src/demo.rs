@@ -547,7 +547,8 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     r.stage(
         "sim",
         &sim_params,
-        &[&merged, &q4_text, &q4_mmproj],
+        // The dataset too: the constant baseline's command is its train split's median.
+        &[&merged, &q4_text, &q4_mmproj, &data],
         &[sim_dir.join("sim.json")],
         || {
             let sweep = Sweep {

@@ -54,7 +54,7 @@ pub(super) fn spec(
             zero_centred(q, n)
         })
         .collect();
-    positions_of(&request.order).map_err(Error::Contract)?;
+    // The order is checked with the rest of the contract (`validate`).
     Ok(BinSpec {
         n_bins: n,
         ranges,
