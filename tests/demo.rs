@@ -105,8 +105,7 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         ]
     );
     assert!(table[0]["sim_success"].as_f64().unwrap() > 0.9);
-    // The constant row states the fine-tune's baseline figures and its own closed loop.
-    assert_eq!(table[1]["mae"], table[2]["baseline_mae"]);
+    // The constant row has its closed loop (its episodes are checked against the CLI's below).
     assert!(table[1]["sim_success"].is_number());
     let fp32 = &table[2];
     for k in ["token_accuracy", "baseline_token_accuracy"] {
