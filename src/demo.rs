@@ -540,15 +540,17 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     // held-out seeds.
     let sim_dir = reports.join("sim");
     let (q4_text, q4_mmproj) = files[&Quant::Q4KM].clone();
+    // The constant baseline's command is part of the key (exactly, via Debug): it is all the
+    // stage reads of the dataset, so a changed val frame does not rerun the sim.
+    let (constant_name, mut constant) = ConstantPolicy::train_median(&ds)?;
     let sim_params = format!(
-        "{} episodes {:?} seed {SIM_SEED}",
+        "{} episodes {:?} seed {SIM_SEED} {constant:?}",
         opts.sim_episodes, opts.sim_latencies_ms
     );
     r.stage(
         "sim",
         &sim_params,
-        // The dataset too: the constant baseline's command is its train split's median.
-        &[&merged, &q4_text, &q4_mmproj, &data],
+        &[&merged, &q4_text, &q4_mmproj],
         &[sim_dir.join("sim.json")],
         || {
             let sweep = Sweep {
@@ -562,8 +564,7 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
             ));
             let mut rows = Vec::new();
             sweep.run("expert", &mut ExpertPolicy::new(&world), &sbar, &mut rows)?;
-            let (name, mut constant) = ConstantPolicy::train_median(&ds)?;
-            sweep.run(&name, &mut constant, &sbar, &mut rows)?;
+            sweep.run(&constant_name, &mut constant, &sbar, &mut rows)?;
             sweep.run(
                 "fp32 (candle)",
                 open_policy(&reference_spec)?.as_mut(),
