@@ -39,6 +39,13 @@ pub struct DemoOptions {
     /// pretraining that teaches the base to see (docs/recipes.md).
     #[serde(default)]
     pub pretrain_steps: u64,
+    /// A fine-tuning recipe in place of the embedded recipes/demo.toml (its paths and step
+    /// counts are the demo's).
+    #[serde(default)]
+    pub recipe: Option<PathBuf>,
+    /// A world in place of the embedded recipes/demo-world.toml.
+    #[serde(default)]
+    pub world: Option<PathBuf>,
     pub train_steps: u64,
     pub sim_episodes: u64,
     pub sim_latencies_ms: Vec<u64>,
@@ -54,6 +61,8 @@ impl DemoOptions {
                 force,
                 episodes: 16,
                 pretrain_steps: 0,
+                recipe: None,
+                world: None,
                 train_steps: 80,
                 sim_episodes: 2,
                 sim_latencies_ms: vec![0, 500],
@@ -66,6 +75,8 @@ impl DemoOptions {
                 force,
                 episodes: 40,
                 pretrain_steps: 0,
+                recipe: None,
+                world: None,
                 train_steps: 200,
                 sim_episodes: 10,
                 sim_latencies_ms: vec![0, 150, 500, 1000],
@@ -236,6 +247,17 @@ fn machine() -> String {
     )
 }
 
+/// A file's text and its name, or the embedded default's.
+fn text_or(path: &Option<PathBuf>, embedded: &str, name: &str) -> Result<(String, String)> {
+    match path {
+        Some(p) => Ok((
+            std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?,
+            p.display().to_string(),
+        )),
+        None => Ok((embedded.to_string(), name.to_string())),
+    }
+}
+
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     serde_json::from_str(&text).map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))
@@ -288,9 +310,15 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         format!("train.eval_every={}", opts.train_steps),
         format!("train.checkpoint_every={}", opts.train_steps),
     ];
-    let recipe = Recipe::parse(crate::train::recipe::DEMO, "embedded demo recipe", &sets)?;
-    let world: SimConfig = toml::from_str(DEMO_WORLD)
-        .map_err(|e| Error::Invalid(format!("embedded demo world: {e}")))?;
+    let (recipe_text, recipe_origin) = text_or(
+        &opts.recipe,
+        crate::train::recipe::DEMO,
+        "embedded demo recipe",
+    )?;
+    let recipe = Recipe::parse(&recipe_text, &recipe_origin, &sets)?;
+    let (world_text, world_origin) = text_or(&opts.world, DEMO_WORLD, "embedded demo world")?;
+    let world: SimConfig =
+        toml::from_str(&world_text).map_err(|e| Error::Invalid(format!("{world_origin}: {e}")))?;
     let thresholds = recipe.validate.clone().unwrap_or_default();
     let stages = 8 + (opts.pretrain_steps > 0) as u64 + 2 * QUANTS.len() as u64;
     let mut seeds = BTreeMap::from([

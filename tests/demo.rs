@@ -84,8 +84,11 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         }
     }
     // Each stage names the hashes of what it consumed: the exports consumed the merge's output.
-    let merged = &m["stages"][3]["outputs"]["checkpoints/demo-merged"];
-    assert_eq!(&m["stages"][6]["inputs"]["checkpoints/demo-merged"], merged);
+    let merged = &stage(&m, "merge")["outputs"]["checkpoints/demo-merged"];
+    assert_eq!(
+        &stage(&m, "export q4_k_m")["inputs"]["checkpoints/demo-merged"],
+        merged
+    );
     // The table: expert, the constant baseline, FP32, and the three exports, with sizes, gate
     // verdicts and figures.
     let table = m["table"].as_array().unwrap();
@@ -1065,4 +1068,40 @@ fn check_recommended_pair(tmp: &Path, m: &str, sens: &Path, frames: &[&str]) {
             "{f} differs from the sweep's"
         );
     }
+}
+
+/// `--recipe` and `--world` files are read before any stage: a recipe with an unknown key and
+/// a missing world each fail naming the file, with no stage run.
+#[test]
+fn a_bad_demo_recipe_or_world_fails_before_any_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let recipe = tmp.path().join("bad.toml");
+    let text = litevla::train::recipe::DEMO.replace("[lora]", "[lora]\nrank = 8");
+    std::fs::write(&recipe, text).unwrap();
+    let out = tmp.path().join("demo");
+    let o = out.to_str().unwrap();
+    let r = litevla(&[
+        "demo",
+        "--quick",
+        "--out",
+        o,
+        "--recipe",
+        recipe.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success());
+    assert!(err.contains("bad.toml") && err.contains("rank"), "{err}");
+    let world = tmp.path().join("no-such-world.toml");
+    let r = litevla(&[
+        "demo",
+        "--quick",
+        "--out",
+        o,
+        "--world",
+        world.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success());
+    assert!(err.contains("no-such-world.toml"), "{err}");
+    assert!(!out.join("demo.json").exists());
 }

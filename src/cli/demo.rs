@@ -21,12 +21,26 @@ pub struct DemoArgs {
     /// the fine-tune; 0 (the default) fine-tunes the scaffold itself.
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub pretrain_steps: u64,
+    /// Fine-tuning recipe in place of the embedded recipes/demo.toml; the demo sets its
+    /// paths and step counts (e.g. recipes/demo-steer.toml, docs/demo.md).
+    #[arg(long, value_name = "FILE")]
+    pub recipe: Option<PathBuf>,
+    /// LoRA steps of the fine-tune [default: 200, or 80 with --quick].
+    #[arg(long, value_name = "N")]
+    pub train_steps: Option<u64>,
+    /// World (demonstrations and closed loop) in place of the embedded recipes/demo-world.toml.
+    #[arg(long, value_name = "FILE")]
+    pub world: Option<PathBuf>,
 }
 
 pub fn run(a: DemoArgs) -> anyhow::Result<ExitCode> {
+    let sized = DemoOptions::new(a.out.clone(), a.quick, a.force);
     let opts = DemoOptions {
+        train_steps: a.train_steps.unwrap_or(sized.train_steps),
         pretrain_steps: a.pretrain_steps,
-        ..DemoOptions::new(a.out.clone(), a.quick, a.force)
+        recipe: a.recipe,
+        world: a.world,
+        ..sized
     };
     let m = run_demo(&opts, &MultiProgress::new())?;
     print!("{}", markdown(&m));

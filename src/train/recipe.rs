@@ -242,6 +242,10 @@ mod tests {
         let real = shipped("smolvlm-256m-real-text.toml");
         assert_eq!((real.lora.r, real.lora.alpha), (8, 8.0));
         assert!(!real.lora.adapts_vision() && !real.lora.adapts_connector());
+        // The steering route keeps the paper's r and alpha, with the turn rate first.
+        let steer = shipped("demo-steer.toml");
+        assert_eq!((steer.lora.r, steer.lora.alpha), (8, 8.0));
+        assert_eq!(steer.codec.order, ["angular_z", "linear_x"]);
     }
 
     #[test]
