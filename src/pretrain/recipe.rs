@@ -150,7 +150,7 @@ mod tests {
         let p = PretrainRecipe::parse(TINY, "t", &pool)
             .unwrap_err()
             .to_string();
-        assert!(p.contains("scene_pool") && p.contains("= 24"), "{p}");
+        assert!(p.contains("scene_pool") && p.contains("= 48"), "{p}");
         assert!(
             e.contains("frozen_tower_steps") && e.contains("weight_decay"),
             "{e}"
