@@ -1079,29 +1079,22 @@ fn a_bad_demo_recipe_or_world_fails_before_any_stage() {
     let text = litevla::train::recipe::DEMO.replace("[lora]", "[lora]\nrank = 8");
     std::fs::write(&recipe, text).unwrap();
     let out = tmp.path().join("demo");
-    let o = out.to_str().unwrap();
-    let r = litevla(&[
-        "demo",
-        "--quick",
-        "--out",
-        o,
-        "--recipe",
-        recipe.to_str().unwrap(),
-    ]);
-    let err = String::from_utf8_lossy(&r.stderr);
-    assert!(!r.status.success());
+    // The demo's stderr with `flag file`; it must fail.
+    let fails = |flag: &str, file: &Path| {
+        let r = litevla(&[
+            "demo",
+            "--quick",
+            "--out",
+            out.to_str().unwrap(),
+            flag,
+            file.to_str().unwrap(),
+        ]);
+        assert!(!r.status.success());
+        String::from_utf8_lossy(&r.stderr).into_owned()
+    };
+    let err = fails("--recipe", &recipe);
     assert!(err.contains("bad.toml") && err.contains("rank"), "{err}");
-    let world = tmp.path().join("no-such-world.toml");
-    let r = litevla(&[
-        "demo",
-        "--quick",
-        "--out",
-        o,
-        "--world",
-        world.to_str().unwrap(),
-    ]);
-    let err = String::from_utf8_lossy(&r.stderr);
-    assert!(!r.status.success());
+    let err = fails("--world", &tmp.path().join("no-such-world.toml"));
     assert!(err.contains("no-such-world.toml"), "{err}");
     assert!(!out.join("demo.json").exists());
 }
