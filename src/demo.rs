@@ -247,17 +247,6 @@ fn machine() -> String {
     )
 }
 
-/// A file's text and its name, or the embedded default's.
-fn text_or(path: &Option<PathBuf>, embedded: &str, name: &str) -> Result<(String, String)> {
-    match path {
-        Some(p) => Ok((
-            std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?,
-            p.display().to_string(),
-        )),
-        None => Ok((embedded.to_string(), name.to_string())),
-    }
-}
-
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     serde_json::from_str(&text).map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))
@@ -310,13 +299,14 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         format!("train.eval_every={}", opts.train_steps),
         format!("train.checkpoint_every={}", opts.train_steps),
     ];
-    let (recipe_text, recipe_origin) = text_or(
-        &opts.recipe,
+    let (recipe_text, recipe_origin) = crate::fsutil::text_or_embedded(
+        opts.recipe.as_deref(),
         crate::train::recipe::DEMO,
         "embedded demo recipe",
     )?;
     let recipe = Recipe::parse(&recipe_text, &recipe_origin, &sets)?;
-    let (world_text, world_origin) = text_or(&opts.world, DEMO_WORLD, "embedded demo world")?;
+    let (world_text, world_origin) =
+        crate::fsutil::text_or_embedded(opts.world.as_deref(), DEMO_WORLD, "embedded demo world")?;
     let world: SimConfig =
         toml::from_str(&world_text).map_err(|e| Error::Invalid(format!("{world_origin}: {e}")))?;
     let thresholds = recipe.validate.clone().unwrap_or_default();

@@ -1,4 +1,4 @@
-//! Small filesystem helpers shared by the stages that write files.
+//! Small filesystem helpers shared by the stages that read and write files.
 
 use crate::{Error, Result};
 use std::io::Write;
@@ -176,6 +176,21 @@ impl Drop for StagedFiles {
         for (tmp, _) in &self.files {
             let _ = std::fs::remove_file(tmp);
         }
+    }
+}
+
+/// A config file's text and its name for messages, or the embedded default's (`name`).
+pub fn text_or_embedded(
+    path: Option<&Path>,
+    embedded: &str,
+    name: &str,
+) -> Result<(String, String)> {
+    match path {
+        Some(p) => Ok((
+            std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?,
+            p.display().to_string(),
+        )),
+        None => Ok((embedded.to_string(), name.to_string())),
     }
 }
 

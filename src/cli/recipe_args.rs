@@ -1,6 +1,5 @@
 //! The recipe options `fine-tune` and `pretrain` share.
 
-use anyhow::Context;
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
@@ -19,12 +18,10 @@ pub struct RecipeArgs {
 impl RecipeArgs {
     /// The recipe's text and its origin for messages: the file, else `embedded` (`name`).
     pub fn text(&self, embedded: &str, name: &str) -> anyhow::Result<(String, String)> {
-        Ok(match &self.recipe {
-            Some(p) => (
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-                p.display().to_string(),
-            ),
-            None => (embedded.to_string(), name.to_string()),
-        })
+        Ok(crate::fsutil::text_or_embedded(
+            self.recipe.as_deref(),
+            embedded,
+            name,
+        )?)
     }
 }
