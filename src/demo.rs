@@ -39,6 +39,10 @@ pub struct DemoOptions {
     /// pretraining that teaches the base to see (docs/recipes.md).
     #[serde(default)]
     pub pretrain_steps: u64,
+    /// A base checkpoint (folder or Hub id) the fine-tune starts from, in place of the
+    /// scaffold and its pretraining: a `litevla pretrain` output, or the real SmolVLM.
+    #[serde(default)]
+    pub base: Option<String>,
     /// A fine-tuning recipe in place of the embedded recipes/demo.toml (its paths and step
     /// counts are the demo's).
     #[serde(default)]
@@ -61,6 +65,7 @@ impl DemoOptions {
                 force,
                 episodes: 16,
                 pretrain_steps: 0,
+                base: None,
                 recipe: None,
                 world: None,
                 train_steps: 80,
@@ -75,6 +80,7 @@ impl DemoOptions {
                 force,
                 episodes: 40,
                 pretrain_steps: 0,
+                base: None,
                 recipe: None,
                 world: None,
                 train_steps: 200,
@@ -127,6 +133,25 @@ pub struct SeedSet {
 impl SeedSet {
     fn seeds(self) -> impl Iterator<Item = u64> {
         (0..self.count).map(move |i| episode_seed(self.master, i))
+    }
+}
+
+/// The scenes a pretrained base saw: the fields of `litevla pretrain`'s summary.json
+/// (`pretrain::RunRecord`) that the seed check needs.
+#[derive(Debug, Deserialize)]
+struct PretrainScenes {
+    scene_seed: u64,
+    scenes: u64,
+    eval_seed: u64,
+    eval_scenes: u64,
+}
+
+/// The record of a given base made by `litevla pretrain` (`summary.json` beside its model
+/// folder); `None` for any other checkpoint (the real SmolVLM, a scaffold).
+fn given_base_record(model: &Path) -> Result<Option<PretrainScenes>> {
+    match model.parent().map(|run| run.join("summary.json")) {
+        Some(f) if model.ends_with(MODEL_DIR) && f.is_file() => read_json(&f).map(Some),
+        _ => Ok(None),
     }
 }
 
@@ -273,11 +298,21 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         out.join("export"),
         out.join("reports"),
     );
-    // The fine-tune's base: the pretrained checkpoint, or the scaffold itself.
-    let pretrained = if opts.pretrain_steps > 0 {
-        pre_run.join(MODEL_DIR)
-    } else {
-        base.clone()
+    if opts.base.is_some() && opts.pretrain_steps > 0 {
+        return Err(Error::Invalid(
+            "demo: a given base is not pretrained again (--base or --pretrain-steps)".into(),
+        ));
+    }
+    // The fine-tune's base: a given checkpoint, the pretrained scaffold, or the scaffold itself.
+    let given = opts
+        .base
+        .as_deref()
+        .map(crate::model::hub::resolve)
+        .transpose()?;
+    let pretrained = match &given {
+        Some(files) => files.dir.clone(),
+        None if opts.pretrain_steps > 0 => pre_run.join(MODEL_DIR),
+        None => base.clone(),
     };
     let pre_sets = vec![
         format!("base_model={:?}", base.display().to_string()),
@@ -310,7 +345,8 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     let world: SimConfig =
         toml::from_str(&world_text).map_err(|e| Error::Invalid(format!("{world_origin}: {e}")))?;
     let thresholds = recipe.validate.clone().unwrap_or_default();
-    let stages = 8 + (opts.pretrain_steps > 0) as u64 + 2 * QUANTS.len() as u64;
+    let stages =
+        7 + given.is_none() as u64 + (opts.pretrain_steps > 0) as u64 + 2 * QUANTS.len() as u64;
     let mut seeds = BTreeMap::from([
         (
             // Every attempt synthesize may make (it skips episodes the expert fails).
@@ -328,20 +364,32 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
             },
         ),
     ]);
-    if opts.pretrain_steps > 0 {
+    // A given base made by `litevla pretrain` says which scenes it saw (summary.json beside
+    // its model folder); the fine-tune's and closed loop's worlds must not be among them.
+    let pretrain_record = match &given {
+        Some(files) => given_base_record(&files.dir)?,
+        None if opts.pretrain_steps > 0 => Some(PretrainScenes {
+            scene_seed: pre_recipe.scene_seed,
+            scenes: pre_recipe.train.max_steps * pre_recipe.train.batch_size as u64,
+            eval_seed: pre_recipe.eval_seed,
+            eval_scenes: pre_recipe.qa.eval_scenes as u64,
+        }),
+        None => None,
+    };
+    if let Some(p) = &pretrain_record {
         seeds.extend([
             (
                 "pretrain scenes".to_string(),
                 SeedSet {
-                    master: pre_recipe.scene_seed,
-                    count: pre_recipe.train.max_steps * pre_recipe.train.batch_size as u64,
+                    master: p.scene_seed,
+                    count: p.scenes,
                 },
             ),
             (
                 "pretrain held-out scenes".to_string(),
                 SeedSet {
-                    master: pre_recipe.eval_seed,
-                    count: pre_recipe.qa.eval_scenes as u64,
+                    master: p.eval_seed,
+                    count: p.eval_scenes,
                 },
             ),
         ]);
@@ -373,23 +421,25 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     };
     let hidden = ProgressBar::hidden;
 
-    r.stage(
-        "scaffold",
-        "tiny seed 0 f32 fan-in",
-        &[],
-        std::slice::from_ref(&base),
-        || {
-            write_scaffold_with(
-                Preset::Tiny,
-                &base,
-                0,
-                WeightDtype::F32,
-                InitScheme::FanIn,
-                &hidden(),
-                true,
-            )
-        },
-    )?;
+    if given.is_none() {
+        r.stage(
+            "scaffold",
+            "tiny seed 0 f32 fan-in",
+            &[],
+            std::slice::from_ref(&base),
+            || {
+                write_scaffold_with(
+                    Preset::Tiny,
+                    &base,
+                    0,
+                    WeightDtype::F32,
+                    InitScheme::FanIn,
+                    &hidden(),
+                    true,
+                )
+            },
+        )?;
+    }
     if opts.pretrain_steps > 0 {
         r.stage(
             "pretrain",
@@ -902,5 +952,33 @@ mod tests {
         sets.insert("c".into(), set(1000, 3));
         let e = check_disjoint(&sets).unwrap_err().to_string();
         assert!(e.contains("b") && e.contains("c"), "{e}");
+    }
+
+    #[test]
+    fn a_given_base_brings_its_pretraining_scenes_when_it_has_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let model = tmp.path().join(MODEL_DIR);
+        std::fs::create_dir(&model).unwrap();
+        // Not a `litevla pretrain` output: no record.
+        assert!(given_base_record(&model).unwrap().is_none());
+        let summary = tmp.path().join("summary.json");
+        std::fs::write(
+            &summary,
+            r#"{"scene_seed": 2000, "scenes": 28800, "eval_seed": 3000, "eval_scenes": 32, "steps": 1800}"#,
+        )
+        .unwrap();
+        let r = given_base_record(&model).unwrap().unwrap();
+        assert_eq!(
+            (r.scene_seed, r.scenes, r.eval_seed, r.eval_scenes),
+            (2000, 28800, 3000, 32)
+        );
+        // Only a folder named as pretraining names its model reads the record beside it.
+        assert!(given_base_record(tmp.path()).unwrap().is_none());
+        std::fs::write(&summary, "{}").unwrap();
+        let e = given_base_record(&model).unwrap_err().to_string();
+        assert!(
+            e.contains("summary.json") && e.contains("scene_seed"),
+            "{e}"
+        );
     }
 }

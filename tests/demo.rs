@@ -1096,5 +1096,130 @@ fn a_bad_demo_recipe_or_world_fails_before_any_stage() {
     assert!(err.contains("bad.toml") && err.contains("rank"), "{err}");
     let err = fails("--world", &tmp.path().join("no-such-world.toml"));
     assert!(err.contains("no-such-world.toml"), "{err}");
+    let err = fails("--base", &tmp.path().join("no-such-base"));
+    assert!(err.contains("no-such-base"), "{err}");
     assert!(!out.join("demo.json").exists());
+    // A given base is not pretrained again.
+    let both = expect(
+        &[
+            "demo",
+            "--base",
+            "b",
+            "--pretrain-steps",
+            "5",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        2,
+    );
+    assert!(both.contains("--pretrain-steps"), "{both}");
+}
+
+/// The pretrained stand-in base `scripts/pretrained-base.sh` makes (recipes/pretrain-tiny.toml,
+/// cached outside the clone; .ci/run sets `LITEVLA_PRETRAINED_BASE`), or `None` after saying
+/// why: a failure under CI.
+fn pretrained_base() -> Option<std::path::PathBuf> {
+    let dir = std::env::var_os("LITEVLA_PRETRAINED_BASE").map(std::path::PathBuf::from);
+    if let Some(d) = dir
+        .as_ref()
+        .filter(|d| d.join("model.safetensors").is_file())
+    {
+        return Some(d.clone());
+    }
+    let why = format!(
+        "LITEVLA_PRETRAINED_BASE ({dir:?}) names no pretrained base: \
+         `scripts/pretrained-base.sh target/release/litevla` makes one and prints its folder"
+    );
+    assert!(!common::ci(), "{why}");
+    eprintln!("steering test skipped: {why}");
+    None
+}
+
+/// The steering route at the quick size, on the pretrained stand-in base (`demo --base`): the
+/// FP32 policy reaches go-to targets the constant command never reaches, and its turn-rate
+/// error is well below the constant's. The margins are half the smaller gain of two LoRA seeds
+/// measured on this base (docs/demo.md, "The steering route in CI"): go-to success 11/16 and
+/// 7/16 against the constant's 0/16 (20 held-out episodes), free-running angular_z MAE 0.370x
+/// and 0.366x the constant's; so at least 20 points of go-to success over the constant and at
+/// most 0.68x its error.
+#[test]
+fn the_quick_demo_on_the_pretrained_base_steers() {
+    let Some(base) = pretrained_base() else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let arg = |p: &Path| p.to_str().unwrap().to_string();
+    let run = litevla(&[
+        "demo".to_string(),
+        "--quick".into(),
+        "--out".into(),
+        arg(&out),
+        "--base".into(),
+        arg(&base),
+        "--recipe".into(),
+        arg(&repo.join("recipes/demo-steer.toml")),
+        "--world".into(),
+        arg(&repo.join("recipes/demo-steer-world.toml")),
+        "--train-steps".into(),
+        "600".into(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let m = json(&out.join("demo.json"));
+    // The given base replaces scaffold and pretraining; the fine-tune records its hash, and the
+    // scenes it was pretrained on (its summary.json) join the seed check.
+    assert_eq!(stage_names(&m)[0], "synthesize");
+    let ins = stage(&m, "fine-tune")["inputs"].as_object().unwrap();
+    assert_eq!(ins[base.to_str().unwrap()].as_str().unwrap().len(), 64);
+    let record = json(&base.parent().unwrap().join("summary.json"));
+    assert_eq!(
+        m["seeds"]["pretrain scenes"]["master"],
+        record["scene_seed"]
+    );
+    assert_eq!(m["seeds"]["pretrain scenes"]["count"], record["scenes"]);
+    let fp32 = &m["table"][2];
+    assert_eq!(fp32["policy"], "fp32 (candle, merged)");
+    let f = |v: &serde_json::Value| v.as_f64().unwrap();
+    let (mae, mae0) = (f(&fp32["mae"][1]), f(&fp32["baseline_mae"][1]));
+    assert!(mae <= 0.68 * mae0, "angular_z MAE {mae} vs constant {mae0}");
+
+    // Closed loop on 20 held-out episodes at 0 ms: FP32 against the constant command.
+    let report = tmp.path().join("sim");
+    let sim = litevla(&[
+        "sim".to_string(),
+        "--policy".into(),
+        arg(&out.join("checkpoints/demo-merged")),
+        "--data".into(),
+        arg(&out.join("data/demo")),
+        "--constant-baseline".into(),
+        "--episodes".into(),
+        "20".into(),
+        "--latency-ms".into(),
+        "0".into(),
+        "--out".into(),
+        arg(&report),
+    ]);
+    assert!(
+        sim.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sim.stderr)
+    );
+    let rows = json(&report.join("sim.json"));
+    let goto = |i: usize| f(&rows[i]["summary"]["goto_success_rate"]);
+    assert!(rows[1]["policy"]
+        .as_str()
+        .unwrap()
+        .starts_with("constant ("));
+    assert!(
+        goto(2) >= goto(1) + 0.20,
+        "go-to success {} vs the constant's {}",
+        goto(2),
+        goto(1)
+    );
 }

@@ -21,6 +21,11 @@ pub struct DemoArgs {
     /// the fine-tune; 0 (the default) fine-tunes the scaffold itself.
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub pretrain_steps: u64,
+    /// Fine-tune this base (checkpoint folder or Hub id) instead of scaffolding one: a
+    /// `litevla pretrain` output's model folder (its scenes join the seed check), or
+    /// HuggingFaceTB/SmolVLM-256M-Instruct.
+    #[arg(long, value_name = "MODEL", conflicts_with = "pretrain_steps")]
+    pub base: Option<String>,
     /// Fine-tuning recipe in place of the embedded recipes/demo.toml; the demo sets its
     /// paths and step counts (e.g. recipes/demo-steer.toml, docs/demo.md).
     #[arg(long, value_name = "FILE")]
@@ -38,6 +43,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<ExitCode> {
     let opts = DemoOptions {
         train_steps: a.train_steps.unwrap_or(sized.train_steps),
         pretrain_steps: a.pretrain_steps,
+        base: a.base,
         recipe: a.recipe,
         world: a.world,
         ..sized
