@@ -34,9 +34,9 @@ pub struct DemoOptions {
     pub force: bool,
     pub episodes: u64,
     /// Optimizer steps of the base's pretraining (embedded recipes/pretrain-tiny.toml); 0:
-    /// no pretraining, the fine-tune starts from the scaffold. Off by default: on 2 cores a
-    /// full-parameter step costs ~1.6 s per frame, so no budget of the demo holds a
-    /// pretraining that teaches the base to see (docs/recipes.md).
+    /// no pretraining, the fine-tune starts from the scaffold. Off by default: a base that
+    /// steers takes 1800 steps (16 minutes on 2 cores), more than the demo's budgets hold, so
+    /// `base` takes one pretrained once instead (docs/demo.md, "The steering route").
     #[serde(default)]
     pub pretrain_steps: u64,
     /// A base checkpoint (folder or Hub id) the fine-tune starts from, in place of the
