@@ -39,9 +39,10 @@ if ls -d "$WORK"/run/checkpoint-* >/dev/null 2>&1; then
 else
     rm -rf "$WORK/run"   # killed before its first checkpoint: nothing to resume
 fi
-echo "pretrained-base: pretraining the stand-in base into $DONE (18-24 min on 2 cores)" >&2
+echo "pretrained-base: pretraining the stand-in base into $DONE (16-24 min on 2 cores)" >&2
 "$BIN" pretrain --recipe recipes/pretrain-tiny.toml \
     --set "base_model=\"$WORK/base\"" --set "output=\"$WORK/run\"" "${resume[@]}" >&2
+rm -rf "$WORK"/run/checkpoint-*   # the resume point, not needed once the run is done
 mv "$WORK/run" "$DONE"
 rm -rf "$WORK"
 echo "$DONE/model"
