@@ -6,7 +6,7 @@ use crate::artifact::hash_path;
 use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
 use crate::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
-use crate::pretrain::{pretrain, PretrainRecipe, MODEL_DIR};
+use crate::pretrain::{pretrain, PretrainRecipe, RunRecord, MODEL_DIR};
 use crate::report::{Page, Tone};
 use crate::runtime::{open_policy, PolicySpec};
 use crate::sim::eval::{Sweep, SweepRow};
@@ -136,19 +136,9 @@ impl SeedSet {
     }
 }
 
-/// The scenes a pretrained base saw: the fields of `litevla pretrain`'s summary.json
-/// (`pretrain::RunRecord`) that the seed check needs.
-#[derive(Debug, Deserialize)]
-struct PretrainScenes {
-    scene_seed: u64,
-    scenes: u64,
-    eval_seed: u64,
-    eval_scenes: u64,
-}
-
 /// The record of a given base made by `litevla pretrain` (`summary.json` beside its model
 /// folder); `None` for any other checkpoint (the real SmolVLM, a scaffold).
-fn given_base_record(model: &Path) -> Result<Option<PretrainScenes>> {
+fn given_base_record(model: &Path) -> Result<Option<RunRecord>> {
     match model.parent().map(|run| run.join("summary.json")) {
         Some(f) if model.ends_with(MODEL_DIR) && f.is_file() => read_json(&f).map(Some),
         _ => Ok(None),
@@ -366,32 +356,35 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     ]);
     // A given base made by `litevla pretrain` says which scenes it saw (summary.json beside
     // its model folder); the fine-tune's and closed loop's worlds must not be among them.
-    let pretrain_record = match &given {
-        Some(files) => given_base_record(&files.dir)?,
-        None if opts.pretrain_steps > 0 => Some(PretrainScenes {
-            scene_seed: pre_recipe.scene_seed,
-            scenes: pre_recipe.train.max_steps * pre_recipe.train.batch_size as u64,
-            eval_seed: pre_recipe.eval_seed,
-            eval_scenes: pre_recipe.qa.eval_scenes as u64,
+    let pretrain_sets = match &given {
+        Some(files) => given_base_record(&files.dir)?.map(|r| {
+            (
+                SeedSet {
+                    master: r.scene_seed,
+                    count: r.scenes,
+                },
+                SeedSet {
+                    master: r.eval_seed,
+                    count: r.eval_scenes as u64,
+                },
+            )
         }),
+        None if opts.pretrain_steps > 0 => Some((
+            SeedSet {
+                master: pre_recipe.scene_seed,
+                count: pre_recipe.train.max_steps * pre_recipe.train.batch_size as u64,
+            },
+            SeedSet {
+                master: pre_recipe.eval_seed,
+                count: pre_recipe.qa.eval_scenes as u64,
+            },
+        )),
         None => None,
     };
-    if let Some(p) = &pretrain_record {
+    if let Some((scenes, held_out)) = pretrain_sets {
         seeds.extend([
-            (
-                "pretrain scenes".to_string(),
-                SeedSet {
-                    master: p.scene_seed,
-                    count: p.scenes,
-                },
-            ),
-            (
-                "pretrain held-out scenes".to_string(),
-                SeedSet {
-                    master: p.eval_seed,
-                    count: p.eval_scenes,
-                },
-            ),
+            ("pretrain scenes".to_string(), scenes),
+            ("pretrain held-out scenes".to_string(), held_out),
         ]);
     }
     check_disjoint(&seeds)?;
@@ -962,11 +955,27 @@ mod tests {
         // Not a `litevla pretrain` output: no record.
         assert!(given_base_record(&model).unwrap().is_none());
         let summary = tmp.path().join("summary.json");
-        std::fs::write(
-            &summary,
-            r#"{"scene_seed": 2000, "scenes": 28800, "eval_seed": 3000, "eval_scenes": 32, "steps": 1800}"#,
-        )
-        .unwrap();
+        let record = RunRecord {
+            base_model: "scaffold".into(),
+            scene_seed: 2000,
+            scenes: 28800,
+            frames: 28800,
+            eval_seed: 3000,
+            eval_scenes: 32,
+            steps: 1800,
+            parameters: 1,
+            eval: crate::pretrain::QaEvaluation {
+                scenes: 32,
+                questions: 32,
+                loss: 0.2,
+                token_accuracy: 0.9,
+                exact: BTreeMap::new(),
+                bearing_mae_deg: 2.9,
+                bearing_baseline_mae_deg: 17.4,
+                bearing_unreadable: 1,
+            },
+        };
+        std::fs::write(&summary, serde_json::to_string(&record).unwrap()).unwrap();
         let r = given_base_record(&model).unwrap().unwrap();
         assert_eq!(
             (r.scene_seed, r.scenes, r.eval_seed, r.eval_scenes),
@@ -977,7 +986,7 @@ mod tests {
         std::fs::write(&summary, "{}").unwrap();
         let e = given_base_record(&model).unwrap_err().to_string();
         assert!(
-            e.contains("summary.json") && e.contains("scene_seed"),
+            e.contains("summary.json") && e.contains("missing field"),
             "{e}"
         );
     }

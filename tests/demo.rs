@@ -1150,27 +1150,25 @@ fn the_quick_demo_on_the_pretrained_base_steers() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("demo");
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let arg = |p: &Path| p.to_str().unwrap().to_string();
-    let run = litevla(&[
-        "demo".to_string(),
-        "--quick".into(),
-        "--out".into(),
-        arg(&out),
-        "--base".into(),
-        arg(&base),
-        "--recipe".into(),
-        arg(&repo.join("recipes/demo-steer.toml")),
-        "--world".into(),
-        arg(&repo.join("recipes/demo-steer-world.toml")),
-        "--train-steps".into(),
-        "600".into(),
-    ]);
-    assert!(
-        run.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&run.stdout),
-        String::from_utf8_lossy(&run.stderr)
-    );
+    let path = |p: &Path| p.to_str().unwrap().to_string();
+    let (o, b) = (path(&out), path(&base));
+    let recipe = path(&repo.join("recipes/demo-steer.toml"));
+    let world = path(&repo.join("recipes/demo-steer-world.toml"));
+    let demo = [
+        "demo",
+        "--quick",
+        "--out",
+        &o,
+        "--base",
+        &b,
+        "--recipe",
+        &recipe,
+        "--world",
+        &world,
+        "--train-steps",
+        "600",
+    ];
+    expect(&demo, 0);
     let m = json(&out.join("demo.json"));
     // The given base replaces scaffold and pretraining; the fine-tune records its hash, and the
     // scenes it was pretrained on (its summary.json) join the seed check.
@@ -1191,25 +1189,26 @@ fn the_quick_demo_on_the_pretrained_base_steers() {
 
     // Closed loop on 20 held-out episodes at 0 ms: FP32 against the constant command.
     let report = tmp.path().join("sim");
-    let sim = litevla(&[
-        "sim".to_string(),
-        "--policy".into(),
-        arg(&out.join("checkpoints/demo-merged")),
-        "--data".into(),
-        arg(&out.join("data/demo")),
-        "--constant-baseline".into(),
-        "--episodes".into(),
-        "20".into(),
-        "--latency-ms".into(),
-        "0".into(),
-        "--out".into(),
-        arg(&report),
-    ]);
-    assert!(
-        sim.status.success(),
-        "{}",
-        String::from_utf8_lossy(&sim.stderr)
+    let (merged, data, rep) = (
+        path(&out.join("checkpoints/demo-merged")),
+        path(&out.join("data/demo")),
+        path(&report),
     );
+    let sim = [
+        "sim",
+        "--policy",
+        &merged,
+        "--data",
+        &data,
+        "--constant-baseline",
+        "--episodes",
+        "20",
+        "--latency-ms",
+        "0",
+        "--out",
+        &rep,
+    ];
+    expect(&sim, 0);
     let rows = json(&report.join("sim.json"));
     let goto = |i: usize| f(&rows[i]["summary"]["goto_success_rate"]);
     assert!(rows[1]["policy"]
