@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The demo's pretrained stand-in base, made once and cached outside the clone: the tiny
 # scaffold (seed 0, fan-in, as `litevla demo` makes it) pretrained by recipes/pretrain-tiny.toml
-# (1800 steps of 16 frames, the vision tower frozen: about 17 min on 2 cores with the release
-# binary, 24 with the test build's). A base that steers needs that many frames (docs/recipes.md,
-# "The demo's pretraining budget"), more than the quick demo's 3 minutes hold, so CI pretrains
-# it once, like fetched weights, and the steering test fine-tunes from it (`litevla demo --base`).
+# (1800 steps of 16 frames, the vision tower frozen: 16 min 19 s measured on 2 cores with the
+# release binary; an estimated 24 min with the test build's, from its 20 frames/s). A base that
+# steers needs that many frames (docs/recipes.md, "The demo's pretraining budget"), more than
+# the quick demo's 3 minutes hold, so CI pretrains it once, like fetched weights, and the
+# steering test fine-tunes from it (`litevla demo --base`).
 #
 # Usage: scripts/pretrained-base.sh LITEVLA_BIN [CACHE_ROOT]
 #   (default CACHE_ROOT: $HOME/.cache/litevla-pretrained). Prints the model folder.
