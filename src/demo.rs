@@ -197,6 +197,13 @@ impl Runner<'_> {
         work: impl FnOnce() -> Result<()>,
     ) -> Result<bool> {
         self.bar.set_message(name.to_string());
+        // Off a terminal the bar draws nothing; these lines say what it would.
+        let which = format!(
+            "demo: stage {}/{} {name}",
+            self.bar.position() + 1,
+            self.bar.length().unwrap_or(0)
+        );
+        crate::progress::note(format_args!("{which} started"));
         let mut h = Sha256::new();
         h.update(name.as_bytes());
         h.update(params.as_bytes());
@@ -227,12 +234,21 @@ impl Runner<'_> {
         for o in outputs {
             outs.insert(self.rel(o), hash_path(o)?);
         }
+        let took = t0.elapsed();
+        if unchanged {
+            crate::progress::note(format_args!("{which} skipped: unchanged"));
+        } else {
+            crate::progress::note(format_args!(
+                "{which} done in {}",
+                crate::progress::clock(took)
+            ));
+        }
         self.manifest.stages.push(StageRecord {
             name: name.into(),
             key,
             inputs: ins,
             outputs: outs,
-            seconds: t0.elapsed().as_secs_f64(),
+            seconds: took.as_secs_f64(),
             skipped: unchanged,
         });
         self.save()?;
@@ -335,8 +351,10 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
     let world: SimConfig =
         toml::from_str(&world_text).map_err(|e| Error::Invalid(format!("{world_origin}: {e}")))?;
     let thresholds = recipe.validate.clone().unwrap_or_default();
+    // synthesize, fine-tune, merge, sim, bench; scaffold, pretrain; an export and a validate
+    // per quant.
     let stages =
-        7 + given.is_none() as u64 + (opts.pretrain_steps > 0) as u64 + 2 * QUANTS.len() as u64;
+        5 + given.is_none() as u64 + (opts.pretrain_steps > 0) as u64 + 2 * QUANTS.len() as u64;
     let mut seeds = BTreeMap::from([
         (
             // Every attempt synthesize may make (it skips episodes the expert fails).
@@ -388,6 +406,8 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         ]);
     }
     check_disjoint(&seeds)?;
+    // The terminal's stage bar; off a terminal the multi hides it and `Runner::stage` prints
+    // a line as each stage starts and ends instead.
     let bar = multi.add(ProgressBar::new(stages));
     bar.set_style(
         ProgressStyle::with_template("demo [{elapsed_precise}] {bar:30} {pos}/{len} stages: {msg}")
@@ -469,7 +489,12 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                     ..Default::default()
                 },
             };
-            synthesize(&data, &o, &multi.add(ProgressBar::new(opts.episodes))).map(|_| ())
+            let sbar = multi.add(crate::progress::bar(
+                opts.episodes,
+                "synthesize",
+                "episodes",
+            ));
+            synthesize(&data, &o, &sbar).map(|_| ())
         },
     )?;
     let adapter = run.join("adapter");
@@ -582,7 +607,11 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                         ..Default::default()
                     }),
                 };
-                let vbar = multi.add(ProgressBar::new(frames.len() as u64));
+                let vbar = multi.add(crate::progress::bar(
+                    frames.len() as u64,
+                    &format!("validate {}", q.suffix()),
+                    "frames",
+                ));
                 let (report, (rd, cd)) = validate::validate(
                     &specs,
                     &frames,
@@ -620,8 +649,10 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                 episodes: opts.sim_episodes,
                 latencies: opts.sim_latencies_ms.iter().map(|&ms| Some(ms)).collect(),
             };
-            let sbar = multi.add(ProgressBar::new(
+            let sbar = multi.add(crate::progress::bar(
                 4 * opts.sim_episodes * opts.sim_latencies_ms.len() as u64,
+                "sim",
+                "episodes",
             ));
             let mut rows = Vec::new();
             sweep.run("expert", &mut ExpertPolicy::new(&world), &sbar, &mut rows)?;
@@ -660,7 +691,11 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                 ..Default::default()
             })?;
             let imgs: Vec<PathBuf> = frames.iter().take(8).map(|f| f.image.clone()).collect();
-            let bbar = multi.add(ProgressBar::new(opts.bench_runs as u64));
+            let bbar = multi.add(crate::progress::bar(
+                opts.bench_runs as u64,
+                "bench",
+                "runs",
+            ));
             let samples = crate::runtime::bench::measure(
                 p.as_mut(),
                 &imgs,

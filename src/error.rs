@@ -28,6 +28,9 @@ pub enum Error {
     Image { path: String, msg: String },
     #[error("{0}")]
     Invalid(String),
+    /// A command-line flag whose value cannot be used (exit 2, like clap's own usage errors).
+    #[error("{flag} {msg}")]
+    Usage { flag: String, msg: String },
     #[error("refusing to overwrite non-empty directory {0} (pass --force to replace it)")]
     NotEmpty(PathBuf),
     #[error("action contract: {0}")]
@@ -55,3 +58,16 @@ impl Error {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Runs `f`, turning a panic inside it into its message: for third-party readers that panic on
+/// malformed input (candle's GGUF header, the parquet crate), so a bad file is an error naming
+/// it, not a crash. Not for our own code, whose panics are bugs to fix.
+pub fn catch_panic<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|panic| {
+        panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default()
+    })
+}

@@ -14,6 +14,7 @@ pub mod llama_backend;
 pub mod model;
 pub mod policy;
 pub mod pretrain;
+pub mod progress;
 pub mod release;
 pub mod report;
 pub mod ros;

@@ -9,7 +9,7 @@ fn main() -> std::process::ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            litevla::cli::exit::COULD_NOT_RUN.into()
         }
     }
 }

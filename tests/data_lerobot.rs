@@ -1,6 +1,9 @@
 //! LeRobot import against datasets written by HF `datasets` (tests/fixtures/make_lerobot.py).
 
 mod common;
+// The lerobot_import fuzz target's input layout, for its seeds' test below.
+#[path = "../fuzz/common/lerobot_dir.rs"]
+mod lerobot_dir;
 
 use indicatif::ProgressBar;
 use litevla::action::Interval;
@@ -177,6 +180,65 @@ fn index_beyond_the_feature_is_refused() {
     );
 }
 
+/// A copy of fixture `name` whose info.json declares `action` with `len` values.
+fn with_declared_action_len(name: &str, len: u64, dir: &Path) -> std::path::PathBuf {
+    let src = dir.join(name);
+    let from = Path::new(FIXTURES).join(name);
+    for e in walk(&from) {
+        let to = src.join(e.strip_prefix(&from).unwrap());
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(&e, &to).unwrap();
+    }
+    let info = src.join("meta/info.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+    v["features"]["action"]["shape"] = serde_json::json!([len]);
+    std::fs::write(&info, v.to_string()).unwrap();
+    src
+}
+
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// Rows shorter than info.json declares (3 values stored, 5 declared, the angular command read
+/// from index 4) are an error naming the file, the row and its episode, with or without given
+/// limits (the limits pass reads the column first), never an index panic.
+#[test]
+fn a_row_shorter_than_declared_names_its_file_row_and_episode() {
+    let t = tempfile::tempdir().unwrap();
+    let src = with_declared_action_len("v21_image", 5, t.path());
+    let mut o = options();
+    o.angular_index = 4;
+    for limits in [
+        None,
+        Some([Interval::new(-1.0, 1.0), Interval::new(-2.0, 2.0)]),
+    ] {
+        o.limits = limits;
+        let out = t.path().join(format!("out-{}", limits.is_some()));
+        let e = import_lerobot(&src, &out, &o, &ProgressBar::hidden())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("episode_000000.parquet")
+                && e.contains("row 0 (episode 0)")
+                && e.contains("has 3 value(s)")
+                && e.contains("--angular-index 4"),
+            "{e}"
+        );
+        assert!(!out.exists(), "{} left behind", out.display());
+    }
+}
+
 #[test]
 fn unknown_image_key_is_refused() {
     let t = tempfile::tempdir().unwrap();
@@ -281,4 +343,59 @@ fn cli_import_then_stats() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("\"nope\""));
+}
+
+/// Imports every fuzz input in `fuzz/<rel>` (laid out as the `lerobot_import` target lays it
+/// out) and hands each to `check` with its path, its dataset folder, the output folder and
+/// the result; returns how many there were.
+fn import_fuzz_inputs(
+    rel: &str,
+    check: impl Fn(&Path, &Path, &Path, litevla::Result<WriteSummary>),
+) -> usize {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz").join(rel);
+    let mut n = 0;
+    for f in std::fs::read_dir(&dir).unwrap() {
+        let path = f.unwrap().path();
+        let data = std::fs::read(&path).unwrap();
+        let (info, parquet) = lerobot_dir::split(&data).unwrap();
+        let t = tempfile::tempdir().unwrap();
+        let (src, out) = (t.path().join("src"), t.path().join("out"));
+        lerobot_dir::lay_out(&src, info, parquet).unwrap();
+        let opts = lerobot_dir::options(&src);
+        check(
+            &path,
+            &src,
+            &out,
+            import_lerobot(&src, &out, &opts, &ProgressBar::hidden()),
+        );
+        n += 1;
+    }
+    n
+}
+
+/// The committed `lerobot_import` fuzz seeds (`fuzz/seeds/make_lerobot_seeds.py`) import.
+#[test]
+fn fuzz_seeds_import() {
+    let n = import_fuzz_inputs("seeds/lerobot_import", |path, _, _, r| {
+        let s = r.unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(s.frames > 0, "{}", path.display());
+    });
+    assert!(n >= 2);
+}
+
+/// Inputs that crashed the importer under fuzzing (fuzz/regressions/lerobot_import/: a v2.1
+/// `chunks_size` of 0, a template field width of 65,536, and five parquet files on which the
+/// parquet crate panics in its footer and page decoders) are now errors naming a file of the
+/// dataset, with nothing written.
+#[test]
+fn fuzz_crashes_are_errors_naming_the_file() {
+    let n = import_fuzz_inputs("regressions/lerobot_import", |path, src, out, r| {
+        let e = r
+            .err()
+            .unwrap_or_else(|| panic!("{} imported", path.display()))
+            .to_string();
+        assert!(e.contains(src.to_str().unwrap()), "{}: {e}", path.display());
+        assert!(!out.exists(), "{}", path.display());
+    });
+    assert_eq!(n, 7);
 }

@@ -52,7 +52,7 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("demo");
     let o = out.to_str().unwrap();
-    let run = litevla(&["demo", "--quick", "--out", o]);
+    let run = litevla(&["demo", "--quick", "--scaffold", "--out", o]);
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(
         run.status.success(),
@@ -77,6 +77,17 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
             "bench"
         ]
     );
+    // stderr is piped, not a terminal: each stage says when it starts and ends, out of all.
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    let names = stage_names(&m);
+    for (i, name) in names.iter().enumerate() {
+        let which = format!("demo: stage {}/{} {name}", i + 1, names.len());
+        assert!(
+            stderr.contains(&format!("{which} started\n"))
+                && stderr.contains(&format!("{which} done in ")),
+            "{which}:\n{stderr}"
+        );
+    }
     for s in m["stages"].as_array().unwrap() {
         assert_eq!(s["skipped"], false);
         for (_, h) in s["outputs"].as_object().unwrap() {
@@ -155,8 +166,13 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     pages_open_in_a_browser(&out);
 
     // Nothing changed: every stage is skipped and the outputs keep their hashes.
-    let again = litevla(&["demo", "--quick", "--out", o]);
+    let again = litevla(&["demo", "--quick", "--scaffold", "--out", o]);
     assert!(again.status.success());
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        stderr.contains("demo: stage 12/12 bench skipped: unchanged"),
+        "{stderr}"
+    );
     let m2 = json(&out.join("demo.json"));
     for (a, b) in m["stages"]
         .as_array()
@@ -437,7 +453,13 @@ fn split_episodes(data: &Path, split: &str) -> Vec<u64> {
 
 /// Names of the stages a `demo --quick` re-run ran (not skipped), in order.
 fn rerun(out: &Path, extra: &[&str]) -> (Vec<String>, serde_json::Value) {
-    let mut args = vec!["demo", "--quick", "--out", out.to_str().unwrap()];
+    let mut args = vec![
+        "demo",
+        "--quick",
+        "--scaffold",
+        "--out",
+        out.to_str().unwrap(),
+    ];
     args.extend(extra);
     let run = litevla(&args);
     assert!(
@@ -546,7 +568,16 @@ fn a_failing_gate_makes_the_demo_exit_1(out: &Path) {
     r["verdict"]["pass"] = false.into();
     std::fs::write(out.join(rel), serde_json::to_string_pretty(&r).unwrap()).unwrap();
     record_output(out, "validate q8_0", rel);
-    expect(&["demo", "--quick", "--out", out.to_str().unwrap()], 1);
+    expect(
+        &[
+            "demo",
+            "--quick",
+            "--scaffold",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        1,
+    );
     let m = json(&out.join("demo.json"));
     assert_eq!(m["verdict"], false);
     assert!(m["stages"]
@@ -1115,63 +1146,32 @@ fn a_bad_demo_recipe_or_world_fails_before_any_stage() {
     assert!(both.contains("--pretrain-steps"), "{both}");
 }
 
-/// The pretrained stand-in base `scripts/pretrained-base.sh` makes (recipes/pretrain-tiny.toml,
-/// cached outside the clone; .ci/run sets `LITEVLA_PRETRAINED_BASE`), or `None` after saying
-/// why: a failure under CI.
-fn pretrained_base() -> Option<std::path::PathBuf> {
-    let dir = std::env::var_os("LITEVLA_PRETRAINED_BASE").map(std::path::PathBuf::from);
-    if let Some(d) = dir
-        .as_ref()
-        .filter(|d| d.join("model.safetensors").is_file())
-    {
-        return Some(d.clone());
-    }
-    let why = format!(
-        "LITEVLA_PRETRAINED_BASE ({dir:?}) names no pretrained base: \
-         `scripts/pretrained-base.sh target/release/litevla` makes one and prints its folder"
-    );
-    assert!(!common::ci(), "{why}");
-    eprintln!("steering test skipped: {why}");
-    None
+/// The committed pretrained stand-in base (checkpoints/tiny-pretrained/model, remade by
+/// scripts/pretrained-base.sh; tests/pretrained_base.rs checks it against its provenance).
+fn pretrained_base() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/tiny-pretrained/model")
 }
 
-/// The steering route at the quick size, on the pretrained stand-in base (`demo --base`): the
-/// FP32 policy reaches go-to targets the constant command never reaches, and its turn-rate
-/// error is well below the constant's. The margins are half the smaller gain of two LoRA seeds
-/// measured on this base (docs/demo.md, "The steering route in CI"): go-to success 11/16 and
-/// 7/16 against the constant's 0/16 (20 held-out episodes), free-running angular_z MAE 0.370x
-/// and 0.366x the constant's; so at least 20 points of go-to success over the constant and at
-/// most 0.68x its error.
+/// The default demo at the quick size, the steering route on the committed pretrained base:
+/// the FP32 and Q4_K_M policies reach go-to targets the constant command never reaches, and
+/// the FP32 turn-rate error is well below the constant's. The margins are at most half the
+/// smaller gain of two LoRA seeds measured on this base (docs/demo.md, "The steering route in
+/// CI"): go-to success FP32 11/16 and 7/16, Q4_K_M 10/16 and 8/16, against the constant's 0/16
+/// (20 held-out episodes), free-running angular_z MAE 0.370x and 0.366x the constant's; so at
+/// least 20 points of go-to success over the constant for both and at most 0.68x its error.
 #[test]
 fn the_quick_demo_on_the_pretrained_base_steers() {
-    let Some(base) = pretrained_base() else {
-        return;
-    };
+    let base = pretrained_base();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("demo");
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let path = |p: &Path| p.to_str().unwrap().to_string();
-    let (o, b) = (path(&out), path(&base));
-    let recipe = path(&repo.join("recipes/demo-steer.toml"));
-    let world = path(&repo.join("recipes/demo-steer-world.toml"));
-    let demo = [
-        "demo",
-        "--quick",
-        "--out",
-        &o,
-        "--base",
-        &b,
-        "--recipe",
-        &recipe,
-        "--world",
-        &world,
-        "--train-steps",
-        "600",
-    ];
+    let o = path(&out);
+    // The default route: no --base, --recipe, --world or --train-steps.
+    let demo = ["demo", "--quick", "--out", &o];
     expect(&demo, 0);
     let m = json(&out.join("demo.json"));
-    // The given base replaces scaffold and pretraining; the fine-tune records its hash, and the
-    // scenes it was pretrained on (its summary.json) join the seed check.
+    // The committed base replaces scaffold and pretraining; the fine-tune records its hash, and
+    // the scenes it was pretrained on (its summary.json) join the seed check.
     assert_eq!(stage_names(&m)[0], "synthesize");
     let ins = stage(&m, "fine-tune")["inputs"].as_object().unwrap();
     assert_eq!(ins[base.to_str().unwrap()].as_str().unwrap().len(), 64);
@@ -1187,10 +1187,12 @@ fn the_quick_demo_on_the_pretrained_base_steers() {
     let (mae, mae0) = (f(&fp32["mae"][1]), f(&fp32["baseline_mae"][1]));
     assert!(mae <= 0.68 * mae0, "angular_z MAE {mae} vs constant {mae0}");
 
-    // Closed loop on 20 held-out episodes at 0 ms: FP32 against the constant command.
+    // Closed loop on 20 held-out episodes at 0 ms: FP32 (candle) and Q4_K_M (llama.cpp)
+    // against the constant command.
     let report = tmp.path().join("sim");
-    let (merged, data, rep) = (
+    let (merged, q4, data, rep) = (
         path(&out.join("checkpoints/demo-merged")),
+        path(&out.join("export/demo-q4_k_m.gguf")),
         path(&out.join("data/demo")),
         path(&report),
     );
@@ -1198,6 +1200,8 @@ fn the_quick_demo_on_the_pretrained_base_steers() {
         "sim",
         "--policy",
         &merged,
+        "--policy",
+        &q4,
         "--data",
         &data,
         "--constant-baseline",
@@ -1215,10 +1219,12 @@ fn the_quick_demo_on_the_pretrained_base_steers() {
         .as_str()
         .unwrap()
         .starts_with("constant ("));
-    assert!(
-        goto(2) >= goto(1) + 0.20,
-        "go-to success {} vs the constant's {}",
-        goto(2),
-        goto(1)
-    );
+    for (i, name) in [(2, "FP32"), (3, "Q4_K_M")] {
+        assert!(
+            goto(i) >= goto(1) + 0.20,
+            "{name} go-to success {} vs the constant's {}",
+            goto(i),
+            goto(1)
+        );
+    }
 }

@@ -102,6 +102,28 @@ fn resumes_to_the_same_loss(extra: &[&str]) {
         "the run ended before the kill"
     );
     assert!(!killed.join("model").exists(), "killed after the end");
+    // The newest checkpoint (the run may have passed step 2 before the kill landed).
+    let at = std::fs::read_dir(&killed)
+        .unwrap()
+        .filter_map(|e| {
+            let name = e.unwrap().file_name().into_string().unwrap();
+            name.strip_prefix("checkpoint-")?.parse::<u64>().ok()
+        })
+        .max()
+        .unwrap();
+    assert!(at < 8, "the kill came after the last checkpoint");
+    // Marks every row the killed run logged. The run is seeded, so a resume that restarted
+    // from step 0 would reach the same losses; but it would rewrite every row, unmarked.
+    let marked: String = std::fs::read_to_string(killed.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut row: serde_json::Value = serde_json::from_str(l).unwrap();
+            row["killed_run"] = true.into();
+            format!("{row}\n")
+        })
+        .collect();
+    std::fs::write(killed.join("metrics.jsonl"), marked).unwrap();
     let mut resume = args.clone();
     resume.push("--resume".into());
     let out = cli(&resume);
@@ -142,6 +164,48 @@ fn resumes_to_the_same_loss(extra: &[&str]) {
         &candle_core::Device::Cpu,
     )
     .unwrap();
+    // The resume started at the checkpoint's step: it kept the killed run's rows up to it and
+    // dropped the later ones, which it redid.
+    let kept: Vec<u64> = steps(&b)
+        .into_iter()
+        .zip(&b)
+        .filter(|(_, r)| r["killed_run"] == true)
+        .map(|(s, _)| s)
+        .collect();
+    assert_eq!(
+        kept,
+        (1..=at).collect::<Vec<_>>(),
+        "resumed from step {at}?"
+    );
+    // It restored the weights and AdamW's moments: both end where the uninterrupted run's do
+    // (moments restarted from zero at the checkpoint would not).
+    for f in ["model.safetensors", "optimizer.safetensors"] {
+        let ck = |dir: &Path| dir.join("checkpoint-000008").join(f);
+        assert_same_tensors(&ck(&whole), &ck(&killed));
+    }
+}
+
+/// Asserts the safetensors files hold the same tensors, equal to within rounding.
+fn assert_same_tensors(a: &Path, b: &Path) {
+    let load = |p: &Path| candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
+    let (a, b) = (load(a), load(b));
+    let names = |m: &std::collections::HashMap<String, candle_core::Tensor>| {
+        m.keys().cloned().collect::<std::collections::BTreeSet<_>>()
+    };
+    assert_eq!(names(&a), names(&b));
+    for (name, t) in &a {
+        let flat = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (x, y) = (flat(t), flat(&b[name]));
+        let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = x
+            .iter()
+            .zip(&y)
+            .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        assert!(
+            worst <= 1e-4 * scale,
+            "{name}: differs by {worst} (largest value {scale})"
+        );
+    }
 }
 
 /// Runs the CLI expecting failure before training: non-zero exit, the message, no output.

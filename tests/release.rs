@@ -22,13 +22,16 @@ fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
-/// Asserts `args` fails with a message naming `file`.
+/// Asserts `args` fails with a message naming `file`: `verify` judges the record (exit 1, a
+/// FAIL), `bench` and `run` refuse to run (exit 2, could not run).
 fn refused<S: AsRef<OsStr> + Debug>(args: &[S], file: &Path) -> String {
     let o = litevla(args);
     let text = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(
-        !o.status.success(),
-        "litevla {args:?} should refuse:\n{text}"
+    let want = if args[0].as_ref() == "verify" { 1 } else { 2 };
+    assert_eq!(
+        o.status.code(),
+        Some(want),
+        "litevla {args:?} should refuse with exit {want}:\n{text}"
     );
     assert!(
         text.contains(p(file)),
@@ -351,9 +354,8 @@ fn a_signed_record_verifies_and_any_tampering_is_refused() {
     refused(&bench(&text, &key), &sig);
 }
 
-/// A kill point: which file name (export) or folder state (merge) to kill at.
+/// An export kill point: which file name to kill at.
 type NamePred = fn(&str) -> bool;
-type DirPred<'a> = Box<dyn Fn(&Path) -> bool + 'a>;
 
 /// Names in `dir` that match `pred`.
 fn names(dir: &Path, pred: impl Fn(&str) -> bool) -> Vec<String> {
@@ -445,36 +447,51 @@ fn a_killed_merge_leaves_nothing_under_the_final_name_and_a_rerun_succeeds() {
         p(&out),
         "--no-contract",
     ];
-    let staging = |d: &Path| names(d, |n| n.starts_with(".merged.merge-"));
-    let in_staging = |d: &Path, file: &str| {
-        staging(d)
-            .iter()
-            .any(|s| names(&d.join(s), |n| n.starts_with(file)).len() == 1)
-    };
-    let points: [(&str, DirPred); 3] = [
-        ("staging folder", Box::new(|d| !staging(d).is_empty())),
-        (
-            "weights being written",
-            Box::new(|d| in_staging(d, "model.safetensors")),
-        ),
-        ("side files", Box::new(|d| in_staging(d, "config.json"))),
-    ];
-    for (what, ready) in &points {
-        let landed = kill_when(&args, &run, ready);
-        // The staging folder comes before the model is loaded, so that kill always lands; the
-        // later points are short, and a merge that finished first is complete, not partial.
-        assert!(
-            landed || *what != "staging folder",
-            "merge finished before staging"
+    // Each failpoint aborts the merge at its point (no destructor runs, as under kill -9), so
+    // every point is hit, however fast the machine.
+    let points = ["staged", "weights", "side-files"];
+    let mut left = Vec::new();
+    for point in points {
+        let child = Command::new(env!("CARGO_BIN_EXE_litevla"))
+            .args(args)
+            .env("RAYON_NUM_THREADS", "2")
+            .env("LITEVLA_FAILPOINT", format!("merge:{point}"))
+            .current_dir(&run) // where a core dump would land, if enabled
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let pid = child.id();
+        let o = child.wait_with_output().unwrap();
+        use std::os::unix::process::ExitStatusExt;
+        assert_eq!(
+            o.status.signal(),
+            Some(libc::SIGABRT),
+            "merge:{point} not hit ({}): {}",
+            o.status,
+            String::from_utf8_lossy(&o.stderr)
         );
-        if !landed {
-            eprintln!("merge finished before the kill point ({what})");
-            std::fs::remove_dir_all(&out).unwrap();
-            continue;
-        }
-        assert!(!out.exists(), "killed at {what}: {} exists", out.display());
+        assert!(
+            !out.exists(),
+            "aborted at {point}: {} exists",
+            out.display()
+        );
+        // What it wrote is under its hidden staging name, as far as it got.
+        let staging = run.join(format!(".merged.merge-{pid}"));
+        assert!(
+            staging.is_dir(),
+            "aborted at {point}: no {}",
+            staging.display()
+        );
+        let mut have = names(&staging, |_| true);
+        have.sort();
+        left.push(have);
     }
+    // A re-run beside the aborted runs' staging folders succeeds; the last abort had staged
+    // exactly what it writes.
     expect(&args, 0);
-    assert!(out.join("model.safetensors").is_file() && out.join("config.json").is_file());
+    let mut done = names(&out, |_| true);
+    done.sort();
+    assert!(done.contains(&"config.json".to_string()), "{done:?}");
+    assert_eq!(left, [vec![], vec!["model.safetensors".to_string()], done]);
     LoadedModel::load(p(&out), &candle_core::Device::Cpu).unwrap();
 }

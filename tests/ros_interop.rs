@@ -5,7 +5,8 @@
 //! SIGTERM. Traffic stays on 127.0.0.1, on a domain id of its own.
 //!
 //! Needs the venv that `.ci/run` makes (cyclonedds, rosbags); `LITEVLA_ROS_PYTHON` points
-//! elsewhere, `LITEVLA_SKIP_ROS_INTEROP=1` skips.
+//! elsewhere, `LITEVLA_SKIP_ROS_INTEROP=1` skips. Without it the tests skip, except under
+//! `CI=true`, where they fail.
 
 use candle_core::Device;
 use image::{Rgb, RgbImage};
@@ -32,13 +33,22 @@ fn python() -> Option<PathBuf> {
         .unwrap_or_else(|_| {
             PathBuf::from(std::env::var("HOME").unwrap()).join(".cache/litevla-ros-py/bin/python")
         });
-    assert!(
-        p.exists(),
-        "{}: no interop venv; run .ci/run, or `python3 -m venv ~/.cache/litevla-ros-py && \
-         ~/.cache/litevla-ros-py/bin/pip install -r tests/fixtures/ros/requirements.txt` \
-         (LITEVLA_SKIP_ROS_INTEROP=1 skips)",
-        p.display()
-    );
+    let how = "run .ci/run, or `python3 -m venv ~/.cache/litevla-ros-py && \
+               ~/.cache/litevla-ros-py/bin/pip install -r tests/fixtures/ros/requirements.txt`";
+    if !p.exists() {
+        // Outside CI a missing peer skips (one line saying how to enable it); under CI it fails.
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "{}: no interop venv under CI=true; {how}",
+            p.display()
+        );
+        eprintln!(
+            "skipped: no ROS 2 interop venv at {} (to enable: {how}; LITEVLA_ROS_PYTHON points \
+             elsewhere)",
+            p.display()
+        );
+        return None;
+    }
     Some(p)
 }
 

@@ -84,11 +84,13 @@ fn default_frame() -> Result<image::RgbImage> {
 }
 
 fn progress_bar(what: &'static str) -> ProgressBar {
-    ProgressBar::new(0).with_message(what).with_style(
-        ProgressStyle::with_template("{msg:>8} [{bar:40}] {pos}/{len} {elapsed} ETA {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    )
+    crate::progress::bar(0, what, "runs")
+        .with_message(what)
+        .with_style(
+            ProgressStyle::with_template("{msg:>8} [{bar:40}] {pos}/{len} {elapsed} ETA {eta}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        )
 }
 
 /// The checkpoint the GGUF was exported from, per the manifest export wrote beside it.

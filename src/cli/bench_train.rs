@@ -2,7 +2,7 @@
 
 use crate::train::bench::{bench_train, BenchTrainOptions, StepTiming, PAPER_RECIPE};
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -72,7 +72,7 @@ pub fn run(a: BenchTrainArgs) -> anyhow::Result<ExitCode> {
         script: a.script,
         work_dir: work.clone(),
     };
-    let bar = ProgressBar::new(0).with_style(
+    let bar = crate::progress::bar(0, "bench-train", "steps").with_style(
         ProgressStyle::with_template("{msg:>18} [{bar:40}] {pos}/{len} steps {elapsed}")
             .expect("valid template")
             .progress_chars("=> "),

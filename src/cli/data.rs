@@ -94,16 +94,15 @@ pub struct ImportArgs {
     pub overwrite: bool,
 }
 
-fn bar(len: Option<u64>, what: &str) -> ProgressBar {
-    let (pb, template) = match len {
-        Some(n) => (
-            ProgressBar::new(n),
-            "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} ({per_sec}, eta {eta})",
-        ),
-        None => (
-            ProgressBar::new_spinner(),
-            "{msg} [{elapsed_precise}] {spinner} {pos} ({per_sec})",
-        ),
+/// A bar of `len` `unit`s (a spinner without `len`) that says `what`.
+fn bar(len: Option<u64>, what: &str, unit: &str) -> ProgressBar {
+    let pb = crate::progress::bar(len.unwrap_or(0), what, unit);
+    let template = match len {
+        Some(_) => "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} ({per_sec}, eta {eta})",
+        None => {
+            pb.unset_length();
+            "{msg} [{elapsed_precise}] {spinner} {pos} ({per_sec})"
+        }
     };
     pb.set_style(ProgressStyle::with_template(template).expect("valid template"));
     pb.set_message(what.to_string());
@@ -130,7 +129,7 @@ fn synth(a: SynthArgs) -> anyhow::Result<ExitCode> {
             ..Default::default()
         },
     };
-    let pb = bar(Some(a.episodes), "episodes");
+    let pb = bar(Some(a.episodes), "synthesize", "episodes");
     let t0 = std::time::Instant::now();
     let s =
         synthesize(&a.out, &opts, &pb).with_context(|| format!("writing {}", a.out.display()))?;
@@ -154,7 +153,9 @@ pub fn run(args: DataArgs) -> anyhow::Result<ExitCode> {
     match args.command {
         DataCommand::Synth(a) => synth(a),
         DataCommand::Check { dir } => {
-            let report = check(&dir, &bar(Some(0), "checking images"));
+            // Problems of a dataset are a verdict (exit 1); no folder at all is nothing to judge.
+            anyhow::ensure!(dir.is_dir(), "{}: not a dataset folder", dir.display());
+            let report = check(&dir, &bar(Some(0), "checking images", "images"));
             if report.is_ok() {
                 print!("{}", report.summary);
                 println!("{}: ok", dir.display());
@@ -164,7 +165,7 @@ pub fn run(args: DataArgs) -> anyhow::Result<ExitCode> {
                 println!("{}: {p}", dir.display());
             }
             eprintln!("{}: {} problem(s)", dir.display(), report.problems.len());
-            Ok(ExitCode::FAILURE)
+            Ok(ExitCode::from(super::exit::FAIL))
         }
         DataCommand::Stats { dir, split } => {
             let ds = Dataset::open(&dir)?;
@@ -205,7 +206,7 @@ pub fn run(args: DataArgs) -> anyhow::Result<ExitCode> {
                 val_fraction: a.val_fraction,
                 overwrite: a.overwrite,
             };
-            let pb = bar(None, "importing frames");
+            let pb = bar(None, "importing frames", "frames");
             let s = import_lerobot(&a.src, &a.out, &opts, &pb)
                 .with_context(|| format!("importing {}", a.src.display()))?;
             pb.finish_and_clear();

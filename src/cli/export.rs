@@ -2,7 +2,7 @@
 
 use crate::export::{export, read_overrides, ExportOptions, Quant, TensorOverride};
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -44,7 +44,7 @@ fn parse_override(s: &str) -> Result<TensorOverride, String> {
 }
 
 pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
-    let bar = ProgressBar::new(0).with_style(
+    let bar = crate::progress::bar(0, "export", "tensors").with_style(
         ProgressStyle::with_template("exporting [{bar:40}] {pos}/{len} tensors {elapsed}")
             .expect("valid template")
             .progress_chars("=> "),

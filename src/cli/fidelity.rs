@@ -2,7 +2,7 @@
 
 use crate::validate::fidelity::{measure, read_prompts};
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -31,7 +31,7 @@ pub fn run(args: FidelityArgs) -> anyhow::Result<ExitCode> {
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let bar = ProgressBar::new(0).with_style(
+    let bar = crate::progress::bar(0, "fidelity", "prompts").with_style(
         ProgressStyle::with_template("prompts [{bar:40}] {pos}/{len} {elapsed}")
             .expect("valid template")
             .progress_chars("=> "),

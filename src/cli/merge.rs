@@ -2,7 +2,7 @@
 
 use crate::model::merge::{merge, MergeOptions};
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -32,7 +32,7 @@ pub struct MergeArgs {
 
 pub fn run(a: MergeArgs) -> anyhow::Result<ExitCode> {
     let start = Instant::now();
-    let bar = ProgressBar::new(0).with_style(
+    let bar = crate::progress::bar(0, "merge", "modules").with_style(
         ProgressStyle::with_template("{msg:>25} [{bar:40}] {pos}/{len} modules {elapsed}")
             .expect("valid template")
             .progress_chars("=> "),

@@ -32,6 +32,10 @@ pub struct Cli {
     /// More log output (-v info, -vv debug); RUST_LOG overrides.
     #[arg(short, long, global = true, action = clap::ArgAction::Count)]
     pub verbose: u8,
+    /// No progress: neither the terminal's bars nor, off a terminal, the plain lines every
+    /// LITEVLA_PROGRESS_INTERVAL_SECS seconds (10 by default).
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -78,6 +82,19 @@ pub enum Command {
     Run(Box<run::RunArgs>),
 }
 
+/// The exit codes every command keeps, as `validate` documents them: a command that judges
+/// (validate, verify, data check, demo) exits [`exit::FAIL`] for a verdict of "no", and any
+/// error, from a bad flag or config to an unreadable or refused file, exits
+/// [`exit::COULD_NOT_RUN`] (clap's usage errors exit 2 too), so a pipeline never reads a typo
+/// as "the model drifts".
+pub mod exit {
+    /// A judged FAIL: the gate's verdict, a dataset with problems, a release that does not
+    /// cover the files.
+    pub const FAIL: u8 = 1;
+    /// Could not run or judge.
+    pub const COULD_NOT_RUN: u8 = 2;
+}
+
 pub fn init_tracing(verbose: u8) {
     // RustDDS (the ROS 2 node's DDS) warns on every send to a peer it reaches only over
     // loopback; one level quieter than the rest keeps the node's log readable.
@@ -95,6 +112,7 @@ pub fn init_tracing(verbose: u8) {
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    crate::progress::set_output(crate::progress::choose(cli.quiet));
     match cli.command {
         Command::Infer(a) => infer::run(a).map(|()| ExitCode::SUCCESS),
         Command::Sim(cmd) => sim::run(cmd),

@@ -6,7 +6,7 @@ use crate::model::scaffold::{
     parameter_count, write_scaffold_spec, InitScheme, Preset, ScaffoldSpec, WeightDtype,
 };
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -41,7 +41,7 @@ pub struct ScaffoldArgs {
 
 pub fn run(args: ScaffoldArgs) -> anyhow::Result<ExitCode> {
     let start = Instant::now();
-    let bar = ProgressBar::new(0).with_style(
+    let bar = crate::progress::bar(0, "scaffold", "parameters").with_style(
         ProgressStyle::with_template("{msg:>20} [{bar:40}] {percent:>3}% {elapsed}")
             .expect("valid template")
             .progress_chars("=> "),

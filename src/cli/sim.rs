@@ -6,7 +6,7 @@ use crate::sim::{
 };
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -154,7 +154,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     };
     let rows_per_latency = policies.len() as u64 + 1 + constant.is_some() as u64;
     let runs = rows_per_latency * sweep.latencies.len() as u64 * a.episodes;
-    let bar = ProgressBar::new(runs).with_style(
+    let bar = crate::progress::bar(runs, "sim", "episodes").with_style(
         ProgressStyle::with_template("{msg} {bar:40} {pos}/{len} episodes {elapsed} (eta {eta})")
             .expect("static template"),
     );
@@ -215,7 +215,7 @@ fn expert(a: ExpertArgs) -> anyhow::Result<ExitCode> {
         std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
     }
     let latency = Latency::Fixed(Duration::from_millis(a.latency_ms));
-    let bar = ProgressBar::new(a.episodes).with_style(
+    let bar = crate::progress::bar(a.episodes, "sim expert", "episodes").with_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed}")
             .expect("static template"),
     );

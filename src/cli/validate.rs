@@ -164,7 +164,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
             Ok(if report.verdict.pass {
                 ExitCode::SUCCESS
             } else {
-                ExitCode::from(1)
+                ExitCode::from(super::exit::FAIL)
             })
         }
         Err(e) => {
@@ -175,20 +175,22 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
             crate::release::clear(&out)?;
             eprintln!("error: validation could not run: {msg}");
             eprintln!("report: {}", out.join("report.md").display());
-            Ok(ExitCode::from(2))
+            Ok(ExitCode::from(super::exit::COULD_NOT_RUN))
         }
     }
 }
 
-/// The held-out frames, and a progress bar drawn with `template`.
+/// The held-out frames, and a progress bar called `what` counting `unit`s (frames until the
+/// caller sets another length), drawn with `template`.
 fn frames_and_bar(
     a: &ValidateArgs,
     split: Split,
+    (what, unit): (&str, &str),
     template: &str,
 ) -> anyhow::Result<(Vec<ValFrame>, ProgressBar)> {
     let ds = Dataset::open(&a.data)?;
     let frames = frames(&ds, split, a.stride, a.max_frames)?;
-    let bar = ProgressBar::new(frames.len() as u64)
+    let bar = crate::progress::bar(frames.len() as u64, what, unit)
         .with_style(ProgressStyle::with_template(template).expect("static template"));
     Ok((frames, bar))
 }
@@ -225,6 +227,7 @@ fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyh
     let (frames, bar) = frames_and_bar(
         a,
         split,
+        ("validate", "frames"),
         "validate {bar:40} {pos}/{len} frames {elapsed} (eta {eta})",
     )?;
     let data = a.data.display().to_string();

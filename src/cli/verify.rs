@@ -24,13 +24,20 @@ pub struct VerifyArgs {
 }
 
 pub fn run(a: VerifyArgs) -> Result<ExitCode> {
-    let v = verify(
+    let v = match verify(
         &a.record,
         a.model.as_deref(),
         a.mmproj.as_deref(),
         a.public_key.as_deref(),
-    )
-    .with_context(|| format!("verify {}", a.record.display()))?;
+    ) {
+        Ok(v) => v,
+        // The judged "no": a FAIL record, files it does not cover, a bad signature.
+        Err(e @ crate::Error::Integrity { .. }) => {
+            eprintln!("FAIL: verify {}: {e}", a.record.display());
+            return Ok(ExitCode::from(super::exit::FAIL));
+        }
+        Err(e) => return Err(e).with_context(|| format!("verify {}", a.record.display())),
+    };
     let signed = if a.public_key.is_some() {
         ", signature valid"
     } else {

@@ -134,19 +134,29 @@ fn read_info(src: &Path) -> Result<Info> {
             .ok_or_else(|| missing("data_path"))?
             .to_string(),
         video_path: get_str("video_path").map(str::to_string),
-        chunks_size: v.get("chunks_size").and_then(Value::as_u64).unwrap_or(1000),
+        chunks_size: match v.get("chunks_size") {
+            None => 1000,
+            Some(c) => c
+                .as_u64()
+                .filter(|&c| c > 0)
+                .ok_or_else(|| err(&path, format!("chunks_size {c} must be a positive integer")))?,
+        },
     })
 }
 
+const MAX_TEMPLATE_WIDTH: usize = 255;
+
 /// Fills a Python format template such as `chunk-{chunk_index:03d}/{video_key}`.
-fn fill_template(template: &str, vars: &[(&str, String)]) -> Result<String> {
+fn fill_template(src: &Path, template: &str, vars: &[(&str, String)]) -> Result<String> {
+    // A template comes from info.json: its errors name that file.
+    let bad = |msg: String| err(src.join("meta/info.json"), msg);
     let mut out = String::new();
     let mut rest = template;
     while let Some(open) = rest.find('{') {
         out.push_str(&rest[..open]);
         let close = rest[open..]
             .find('}')
-            .ok_or_else(|| Error::Invalid(format!("unclosed '{{' in template {template:?}")))?
+            .ok_or_else(|| bad(format!("unclosed '{{' in template {template:?}")))?
             + open;
         let spec = &rest[open + 1..close];
         let (name, fmt) = spec.split_once(':').unwrap_or((spec, ""));
@@ -154,14 +164,18 @@ fn fill_template(template: &str, vars: &[(&str, String)]) -> Result<String> {
             .iter()
             .find(|(k, _)| *k == name)
             .map(|(_, v)| v)
-            .ok_or_else(|| {
-                Error::Invalid(format!("unknown field {name:?} in template {template:?}"))
-            })?;
+            .ok_or_else(|| bad(format!("unknown field {name:?} in template {template:?}")))?;
         let width: usize = fmt
             .strip_prefix('0')
             .and_then(|f| f.strip_suffix('d'))
             .and_then(|w| w.parse().ok())
             .unwrap_or(0);
+        // No file name is that long; std's formatter panics from 65,536 on.
+        if width > MAX_TEMPLATE_WIDTH {
+            return Err(bad(format!(
+                "field width {width} in template {template:?} is over {MAX_TEMPLATE_WIDTH}"
+            )));
+        }
         out.push_str(&format!("{value:0>width$}"));
         rest = &rest[close + 1..];
     }
@@ -170,10 +184,20 @@ fn fill_template(template: &str, vars: &[(&str, String)]) -> Result<String> {
 }
 
 /// Rows of a parquet file restricted to `columns` (absent ones are an error naming them).
-fn parquet_rows(path: &Path, columns: &[&str]) -> Result<RowIter<'static>> {
+/// The parquet crate (57.3) panics on some malformed files, in the footer reader and in page
+/// decoding (found by fuzz/fuzz_targets/lerobot_import.rs): those panics are errors naming
+/// the file, here and on every row.
+fn parquet_rows(path: &Path, columns: &[&str]) -> Result<ParquetRows> {
     let perr = |e: parquet::errors::ParquetError| err(path, e.to_string());
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let reader = SerializedFileReader::new(file).map_err(perr)?;
+    let reader = crate::error::catch_panic(|| SerializedFileReader::new(file))
+        .map_err(|why| {
+            err(
+                path,
+                format!("malformed parquet file (parquet reader: {why})"),
+            )
+        })?
+        .map_err(perr)?;
     let schema = reader.metadata().file_metadata().schema();
     let fields: Vec<_> = schema
         .get_fields()
@@ -193,9 +217,40 @@ fn parquet_rows(path: &Path, columns: &[&str]) -> Result<RowIter<'static>> {
         .with_fields(fields)
         .build()
         .map_err(perr)?;
-    RowIter::from_file_into(Box::new(reader))
+    let rows = RowIter::from_file_into(Box::new(reader))
         .project(Some(proj))
-        .map_err(perr)
+        .map_err(perr)?;
+    Ok(ParquetRows {
+        rows,
+        path: path.to_path_buf(),
+        failed: false,
+    })
+}
+
+/// A parquet file's rows, each decoded with its panics turned into an error naming the file;
+/// after the first error it ends (the decoder's state is not to be trusted then).
+struct ParquetRows {
+    rows: RowIter<'static>,
+    path: PathBuf,
+    failed: bool,
+}
+
+impl Iterator for ParquetRows {
+    type Item = Result<Row>;
+
+    fn next(&mut self) -> Option<Result<Row>> {
+        if self.failed {
+            return None;
+        }
+        let next = crate::error::catch_panic(|| self.rows.next()).unwrap_or_else(|why| {
+            Some(Err(parquet::errors::ParquetError::General(format!(
+                "malformed parquet data (parquet reader: {why})"
+            ))))
+        })?;
+        let row = next.map_err(|e| err(&self.path, e.to_string()));
+        self.failed = row.is_err();
+        Some(row)
+    }
 }
 
 fn field<'a>(row: &'a Row, name: &str) -> Option<&'a Field> {
@@ -393,9 +448,9 @@ fn locate(
                         ("video_key", key.to_string()),
                     ]
                 };
-                files.push(src.join(fill_template(&info.data_path, &vars(""))?));
+                files.push(src.join(fill_template(src, &info.data_path, &vars(""))?));
                 if let Some(key) = video_key {
-                    let file = src.join(fill_template(video_template()?, &vars(key))?);
+                    let file = src.join(fill_template(src, video_template()?, &vars(key))?);
                     videos.insert(
                         ep,
                         VideoSpan {
@@ -433,7 +488,7 @@ fn locate(
             let mut by_episode: BTreeMap<u64, (PathBuf, Option<VideoSpan>)> = BTreeMap::new();
             for meta in metas {
                 for row in parquet_rows(&meta, &cols)? {
-                    let row = row.map_err(|e| err(&meta, e.to_string()))?;
+                    let row = row?;
                     let get = |c: &str| {
                         field(&row, c)
                             .and_then(as_u64)
@@ -444,7 +499,7 @@ fn locate(
                         ("chunk_index", get("data/chunk_index")?.to_string()),
                         ("file_index", get("data/file_index")?.to_string()),
                     ];
-                    let data = src.join(fill_template(&info.data_path, &vars)?);
+                    let data = src.join(fill_template(src, &info.data_path, &vars)?);
                     let span = match (&vcols, video_key) {
                         (Some(v), Some(key)) => {
                             let vars = [
@@ -453,7 +508,7 @@ fn locate(
                                 ("file_index", get(&v[1])?.to_string()),
                             ];
                             Some(VideoSpan {
-                                file: src.join(fill_template(video_template()?, &vars)?),
+                                file: src.join(fill_template(src, video_template()?, &vars)?),
                                 from_timestamp: field(&row, &v[2])
                                     .and_then(as_f64)
                                     .ok_or_else(|| err(&meta, format!("{}: not a number", v[2])))?,
@@ -509,7 +564,7 @@ fn read_tasks(src: &Path, version: Version) -> Result<HashMap<u64, String>> {
         Version::V30 => {
             let path = src.join("meta/tasks.parquet");
             for row in parquet_rows(&path, &["task_index", "task"])? {
-                let row = row.map_err(|e| err(&path, e.to_string()))?;
+                let row = row?;
                 match (
                     field(&row, "task_index").and_then(as_u64),
                     field(&row, "task"),
@@ -583,7 +638,26 @@ pub fn import_lerobot(
         None => read_tasks(src, info.version)?,
     };
     let has_done = info.features.contains_key("next.done");
-    let pick = |v: &[f64]| [v[opts.linear_index] as f32, v[opts.angular_index] as f32];
+    // The two commands of one row's action vector; a row shorter than info.json declares is an
+    // error naming the file, row and episode (check_action_key only saw the declared shape).
+    let pick = |v: &[f64], file: &Path, row: usize, episode: Option<u64>| -> Result<[f32; 2]> {
+        match (v.get(opts.linear_index), v.get(opts.angular_index)) {
+            (Some(&l), Some(&a)) => Ok([l as f32, a as f32]),
+            _ => Err(err(
+                file,
+                format!(
+                    "row {row}{}: {:?} has {} value(s), but --linear-index {} and \
+                     --angular-index {} need {} (info.json declares its shape)",
+                    episode.map_or(String::new(), |e| format!(" (episode {e})")),
+                    opts.action_key,
+                    v.len(),
+                    opts.linear_index,
+                    opts.angular_index,
+                    opts.linear_index.max(opts.angular_index) + 1
+                ),
+            )),
+        }
+    };
 
     // Limits: given, or the largest magnitude per dimension (one pass over the action column).
     let limits = match opts.limits {
@@ -591,14 +665,16 @@ pub fn import_lerobot(
         None => {
             let mut peak = [0f32; DIMS];
             for file in &files {
-                for row in parquet_rows(file, &[opts.action_key.as_str()])? {
-                    let row = row.map_err(|e| err(file, e.to_string()))?;
+                let cols = [opts.action_key.as_str(), "episode_index"];
+                for (i, row) in parquet_rows(file, &cols)?.enumerate() {
+                    let row = row?;
                     let v = field(&row, &opts.action_key)
                         .and_then(as_vec)
                         .ok_or_else(|| {
                             err(file, format!("{:?} is not numeric", opts.action_key))
                         })?;
-                    for (p, x) in peak.iter_mut().zip(pick(&v)) {
+                    let episode = field(&row, "episode_index").and_then(as_u64);
+                    for (p, x) in peak.iter_mut().zip(pick(&v, file, i, episode)?) {
                         *p = p.max(x.abs());
                     }
                 }
@@ -663,16 +739,17 @@ pub fn import_lerobot(
         Ok(())
     };
     for file in &files {
-        for row in parquet_rows(file, &cols)? {
-            let row = row.map_err(|e| err(file, e.to_string()))?;
-            let at_row = |what: &str| err(file, format!("row without a valid {what}"));
+        for (i, row) in parquet_rows(file, &cols)?.enumerate() {
+            let row = row?;
+            let at_row = |what: &str| err(file, format!("row {i} without a valid {what}"));
             let values = field(&row, &opts.action_key)
                 .and_then(as_vec)
                 .ok_or_else(|| at_row(&opts.action_key))?;
+            let episode = field(&row, "episode_index")
+                .and_then(as_u64)
+                .ok_or_else(|| at_row("episode_index"))?;
             let r = SourceRow {
-                episode: field(&row, "episode_index")
-                    .and_then(as_u64)
-                    .ok_or_else(|| at_row("episode_index"))?,
+                episode,
                 step: field(&row, "frame_index")
                     .and_then(as_u64)
                     .ok_or_else(|| at_row("frame_index"))?,
@@ -682,7 +759,7 @@ pub fn import_lerobot(
                 task: field(&row, "task_index")
                     .and_then(as_u64)
                     .ok_or_else(|| at_row("task_index"))?,
-                values: pick(&values),
+                values: pick(&values, file, i, Some(episode))?,
                 done: match field(&row, "next.done") {
                     Some(Field::Bool(b)) => Some(*b),
                     _ => None,
@@ -898,9 +975,14 @@ mod tests {
             ("video_key", "cam".to_string()),
         ];
         assert_eq!(
-            fill_template("videos/{video_key}/chunk-{chunk_index:03d}.mp4", &vars).unwrap(),
+            fill_template(
+                Path::new("."),
+                "videos/{video_key}/chunk-{chunk_index:03d}.mp4",
+                &vars
+            )
+            .unwrap(),
             "videos/cam/chunk-003.mp4"
         );
-        assert!(fill_template("{nope:03d}", &vars).is_err());
+        assert!(fill_template(Path::new("."), "{nope:03d}", &vars).is_err());
     }
 }

@@ -131,51 +131,14 @@ pub fn write_file(
     path: &Path,
     metadata: &[(String, Value)],
     tensors: &[TensorHeader],
-    mut data: impl FnMut(usize) -> Result<Vec<u8>>,
+    data: impl FnMut(usize) -> Result<Vec<u8>>,
 ) -> Result<()> {
     let tmp = crate::fsutil::temp_sibling(path);
     let result = (|| -> Result<()> {
         let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let mut w = BufWriter::new(file);
+        write(&mut w, path, metadata, tensors, data)?;
         let io = |e: std::io::Error| Error::io(path, e);
-        w.write_all(MAGIC).map_err(io)?;
-        w.write_all(&VERSION.to_le_bytes()).map_err(io)?;
-        w.write_all(&(tensors.len() as u64).to_le_bytes())
-            .map_err(io)?;
-        w.write_all(&(metadata.len() as u64).to_le_bytes())
-            .map_err(io)?;
-        for (key, value) in metadata {
-            put_str(&mut w, key).map_err(io)?;
-            w.write_all(&type_id(value).to_le_bytes()).map_err(io)?;
-            put_value(&mut w, value)?;
-        }
-        let mut offset = 0u64;
-        for t in tensors {
-            put_str(&mut w, &t.name).map_err(io)?;
-            w.write_all(&(t.shape.len() as u32).to_le_bytes())
-                .map_err(io)?;
-            for d in t.shape.iter().rev() {
-                w.write_all(&(*d as u64).to_le_bytes()).map_err(io)?;
-            }
-            w.write_all(&t.store.ggml_id().to_le_bytes()).map_err(io)?;
-            w.write_all(&offset.to_le_bytes()).map_err(io)?;
-            offset += t.n_bytes() + padding(t.n_bytes());
-        }
-        let pos = w.stream_position().map_err(io)?;
-        w.write_all(&vec![0u8; padding(pos) as usize]).map_err(io)?;
-        for (i, t) in tensors.iter().enumerate() {
-            let bytes = data(i)?;
-            if bytes.len() as u64 != t.n_bytes() {
-                return Err(Error::Tensor {
-                    path: path.display().to_string(),
-                    name: t.name.clone(),
-                    msg: format!("{} data bytes, header says {}", bytes.len(), t.n_bytes()),
-                });
-            }
-            w.write_all(&bytes).map_err(io)?;
-            w.write_all(&vec![0u8; padding(t.n_bytes()) as usize])
-                .map_err(io)?;
-        }
         let file = w.into_inner().map_err(|e| io(e.into_error()))?;
         file.sync_all().map_err(io)?;
         std::fs::rename(&tmp, path).map_err(io)
@@ -184,6 +147,57 @@ pub fn write_file(
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// The GGUF bytes [`write_file`] writes, into any seekable writer (the `gguf_metadata` fuzz
+/// target writes into memory); `path` names the file in errors.
+pub fn write<W: Write + Seek>(
+    w: &mut W,
+    path: &Path,
+    metadata: &[(String, Value)],
+    tensors: &[TensorHeader],
+    mut data: impl FnMut(usize) -> Result<Vec<u8>>,
+) -> Result<()> {
+    let io = |e: std::io::Error| Error::io(path, e);
+    w.write_all(MAGIC).map_err(io)?;
+    w.write_all(&VERSION.to_le_bytes()).map_err(io)?;
+    w.write_all(&(tensors.len() as u64).to_le_bytes())
+        .map_err(io)?;
+    w.write_all(&(metadata.len() as u64).to_le_bytes())
+        .map_err(io)?;
+    for (key, value) in metadata {
+        put_str(w, key).map_err(io)?;
+        w.write_all(&type_id(value).to_le_bytes()).map_err(io)?;
+        put_value(w, value)?;
+    }
+    let mut offset = 0u64;
+    for t in tensors {
+        put_str(w, &t.name).map_err(io)?;
+        w.write_all(&(t.shape.len() as u32).to_le_bytes())
+            .map_err(io)?;
+        for d in t.shape.iter().rev() {
+            w.write_all(&(*d as u64).to_le_bytes()).map_err(io)?;
+        }
+        w.write_all(&t.store.ggml_id().to_le_bytes()).map_err(io)?;
+        w.write_all(&offset.to_le_bytes()).map_err(io)?;
+        offset += t.n_bytes() + padding(t.n_bytes());
+    }
+    let pos = w.stream_position().map_err(io)?;
+    w.write_all(&vec![0u8; padding(pos) as usize]).map_err(io)?;
+    for (i, t) in tensors.iter().enumerate() {
+        let bytes = data(i)?;
+        if bytes.len() as u64 != t.n_bytes() {
+            return Err(Error::Tensor {
+                path: path.display().to_string(),
+                name: t.name.clone(),
+                msg: format!("{} data bytes, header says {}", bytes.len(), t.n_bytes()),
+            });
+        }
+        w.write_all(&bytes).map_err(io)?;
+        w.write_all(&vec![0u8; padding(t.n_bytes()) as usize])
+            .map_err(io)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -100,18 +100,11 @@ pub fn read_gguf<R: std::io::Read + std::io::Seek>(r: &mut R, origin: &str) -> R
     };
     // candle 0.11.1 panics on some malformed headers (`general.alignment` = 0 divides by zero;
     // upstream fix pending, huggingface/candle PR 3876): a bad file is an error, not a crash.
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Content::read(r))) {
+    match crate::error::catch_panic(|| Content::read(r)) {
         Ok(read) => read.map_err(|e| bad(e.to_string())),
-        Err(panic) => {
-            let why = panic
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| panic.downcast_ref::<String>().cloned())
-                .unwrap_or_default();
-            Err(bad(format!(
-                "malformed GGUF header (candle's reader: {why})"
-            )))
-        }
+        Err(why) => Err(bad(format!(
+            "malformed GGUF header (candle's reader: {why})"
+        ))),
     }
 }
 

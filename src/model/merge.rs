@@ -73,6 +73,13 @@ fn merged_weight(w: &Tensor, a: &Tensor, b: &Tensor, scale: f64) -> candle_core:
     w.to_dtype(DType::F32)? + (b.matmul(a)? * scale)?
 }
 
+/// Test hook for crash-consistency: `LITEVLA_FAILPOINT=merge:POINT` aborts here, as kill -9 would.
+fn failpoint(point: &str) {
+    if std::env::var("LITEVLA_FAILPOINT").is_ok_and(|v| v.strip_prefix("merge:") == Some(point)) {
+        std::process::abort();
+    }
+}
+
 pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport> {
     let files = hub::resolve(&opts.base)?;
     let cfg = Idefics3Config::from_file(&files.config)?;
@@ -95,6 +102,7 @@ pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport>
 
     // An existing output is refused before any heavy work.
     let staging = crate::fsutil::StagedDir::begin(&opts.out, opts.force, "merge")?;
+    failpoint("staged");
 
     // Loading the adapter onto the base model checks it as fine-tune and infer do: PEFT
     // options, a tensor for every targeted module, shapes, no tensor without a module.
@@ -149,6 +157,7 @@ pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport>
         path: weights.display().to_string(),
         msg: e.to_string(),
     })?;
+    failpoint("weights");
     let mut copied = Vec::new();
     for name in SIDE_FILES {
         let src = files.dir.join(name);
@@ -161,6 +170,7 @@ pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport>
     if let Some(c) = &contract {
         c.save(&dir.join(CONTRACT_FILE))?;
     }
+    failpoint("side-files");
     staging.commit()?;
     progress.inc(1);
     Ok(MergeReport {

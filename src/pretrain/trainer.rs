@@ -225,7 +225,7 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
     })?;
     let mut metrics = MetricsLog::open(&out.join("metrics.jsonl"), state.step)?;
     let total = t.max_steps;
-    let bar = step_bar(total, state.step, progress);
+    let bar = step_bar("pretrain", total, state.step, progress);
     let t_train = Instant::now();
     let start_step = state.step;
     let mut last_loss = state.losses.last().map_or(f64::NAN, |l| l.1);

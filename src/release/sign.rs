@@ -105,7 +105,15 @@ pub fn sign_file(record: &Path, key: &SigningKey) -> Result<PathBuf> {
 /// these bytes by this key.
 pub fn verify_bytes(record: &Path, bytes: &[u8], key: &VerifyingKey) -> Result<()> {
     let path = sig_path(record);
-    let sig = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let sig = std::fs::read(&path).map_err(|e| match e.kind() {
+        // A record asked to be signed that has no signature is judged unsigned, like a bad one.
+        std::io::ErrorKind::NotFound => Error::Integrity {
+            path: path.display().to_string(),
+            msg: "no signature: the record is unsigned, or its .sig was not shipped beside it"
+                .into(),
+        },
+        _ => Error::io(&path, e),
+    })?;
     check_signature(bytes, &sig, key, record, &path)
 }
 

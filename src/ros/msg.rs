@@ -307,4 +307,35 @@ mod tests {
         assert!(e.to_string().contains("not supported"), "{e}");
         assert!(compressed_to_rgb(&msg("jpeg", vec![1, 2, 3])).is_err());
     }
+
+    /// The committed `ros_image` fuzz seeds (`fuzz/seeds/make_ros_seeds.py`) are DDS samples
+    /// the node takes apart as RustDDS does and converts: `image_*` raw frames at their
+    /// declared size, `compressed_*` PNG and JPEG frames.
+    #[test]
+    fn fuzz_seeds_parse() {
+        use ros2_client::dds::rustdds::no_key::DeserializerAdapter;
+        use ros2_client::dds::rustdds::{bytes::Bytes, CDRDeserializerAdapter, SerializedPayload};
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/ros_image");
+        let (mut raw, mut compressed) = (0, 0);
+        for f in std::fs::read_dir(&dir).unwrap() {
+            let path = f.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            let sample =
+                SerializedPayload::from_bytes(&Bytes::from(std::fs::read(&path).unwrap())).unwrap();
+            let rep = sample.representation_identifier;
+            assert!(CDRDeserializerAdapter::<Image>::supported_encodings().contains(&rep));
+            if name.starts_with("image_") {
+                let m = CDRDeserializerAdapter::<Image>::from_bytes(&sample.value, rep).unwrap();
+                let img = image_to_rgb(&m).unwrap_or_else(|e| panic!("{name}: {e}"));
+                assert_eq!(img.dimensions(), (m.width, m.height), "{name}");
+                raw += 1;
+            } else {
+                let m = CDRDeserializerAdapter::<CompressedImage>::from_bytes(&sample.value, rep)
+                    .unwrap();
+                compressed_to_rgb(&m).unwrap_or_else(|e| panic!("{name}: {e}"));
+                compressed += 1;
+            }
+        }
+        assert!(raw >= 5 && compressed >= 3, "{}", dir.display());
+    }
 }

@@ -117,6 +117,13 @@ impl PolicySpec {
             return Ok(p.clone());
         }
         let text = Path::new(&self.model);
+        // Said first: a missing text file would otherwise read as a missing mmproj.
+        if !text.is_file() {
+            return Err(Error::ModelNotFound(format!(
+                "{}: no such GGUF file",
+                text.display()
+            )));
+        }
         let file = text.file_name().unwrap_or_default().to_string_lossy();
         let same = text.with_file_name(format!("mmproj-{file}"));
         if same.is_file() {

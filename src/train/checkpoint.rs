@@ -169,10 +169,11 @@ pub(crate) fn latest_checkpoint(out: &Path) -> Result<Option<PathBuf>> {
     Ok(checkpoints(out)?.pop().map(|c| c.1))
 }
 
-/// The step progress bar (hidden without `progress`), with the loop's message and ETA.
-pub(crate) fn step_bar(total: u64, position: u64, progress: bool) -> ProgressBar {
+/// The step progress bar of `what` (hidden without `progress`), with the loop's message and
+/// ETA.
+pub(crate) fn step_bar(what: &str, total: u64, position: u64, progress: bool) -> ProgressBar {
     let bar = if progress {
-        ProgressBar::new(total)
+        crate::progress::bar(total, what, "steps")
     } else {
         ProgressBar::hidden()
     };
@@ -181,6 +182,8 @@ pub(crate) fn step_bar(total: u64, position: u64, progress: bool) -> ProgressBar
             .expect("valid template"),
     );
     bar.set_position(position);
+    // A resumed run's jump to its checkpoint's step is not speed.
+    bar.reset_eta();
     bar
 }
 

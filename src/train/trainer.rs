@@ -201,7 +201,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
     let mut metrics = MetricsLog::open(&metrics_path, state.step)?;
     let baseline = Baseline::new(&train);
 
-    let bar = step_bar(total, state.step, progress);
+    let bar = step_bar("fine-tune", total, state.step, progress);
     let t_train = Instant::now();
     let start_step = state.step;
     let mut last_loss = state.losses.last().map_or(f64::NAN, |l| l.1);
@@ -297,7 +297,7 @@ fn prepare(
     };
     let rows: Vec<_> = ds.rows(split)?.collect::<Result<_>>()?;
     let bar = if progress {
-        ProgressBar::new(rows.len() as u64)
+        crate::progress::bar(rows.len() as u64, "vision features", "frames")
     } else {
         ProgressBar::hidden()
     };

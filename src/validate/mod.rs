@@ -89,10 +89,21 @@ impl Thresholds {
             msg: e.to_string(),
         })?;
         match doc.get("validate") {
-            Some(v) if doc.contains_key("base_model") => Self::from_toml(
-                &toml::to_string(v).expect("a TOML value serializes"),
+            // A recipe: its [validate] table holds the thresholds.
+            Some(toml::Value::Table(v)) if doc.contains_key("base_model") => Self::from_toml(
+                &toml::to_string(v).map_err(|e| Error::Config {
+                    path: origin.clone(),
+                    msg: format!("[validate]: {e}"),
+                })?,
                 &format!("{origin} [validate]"),
             ),
+            Some(v) if doc.contains_key("base_model") => Err(Error::Config {
+                path: origin,
+                msg: format!(
+                    "`validate` must be a table of thresholds, not {}",
+                    v.type_str()
+                ),
+            }),
             _ => Self::from_toml(&text, &origin),
         }
     }
@@ -113,11 +124,19 @@ impl Thresholds {
 
     /// Sets one `--max-abs-error DIM=VALUE`.
     pub fn set_abs_error(&mut self, spec: &str) -> Result<()> {
-        let bad = || Error::Invalid(format!("--max-abs-error {spec:?}: expected DIM=VALUE"));
-        let (dim, v) = spec.split_once('=').ok_or_else(bad)?;
-        let v: f64 = v.trim().parse().map_err(|_| bad())?;
+        let bad = |msg: String| Error::Usage {
+            flag: "--max-abs-error".into(),
+            msg: format!("{spec:?}: {msg}"),
+        };
+        let (dim, v) = spec
+            .split_once('=')
+            .ok_or_else(|| bad("expected DIM=VALUE".into()))?;
+        let v: f64 = v
+            .trim()
+            .parse()
+            .map_err(|_| bad("expected DIM=VALUE".into()))?;
         self.max_abs_error.insert(dim.trim().to_string(), v);
-        self.validate().map_err(Error::Invalid)
+        self.validate().map_err(bad)
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {

@@ -504,17 +504,15 @@ fn sweep(
         let (moved, _) = judge.moved(&group, pair.0, pair.1)?;
         let bytes_saved = file_len(src(part))?.saturating_sub(file_len(&one)?);
         let _ = std::fs::remove_file(&one);
-        // Without a terminal the bar draws nothing: a line per group shows a long sweep's pace
-        // in a log.
-        if bar.is_hidden() {
-            eprintln!(
-                "sensitivity {}/{}: {group} {:.1} % of frames moved, mean KL {:.3e}",
-                bar.position() + 1,
-                bar.length().unwrap_or(0),
-                100.0 * moved.disagreement,
-                moved.mean_kl
-            );
-        }
+        // Off a terminal, where the bar draws nothing: a line per group shows a long sweep's
+        // findings in a log as they come.
+        crate::progress::note(format_args!(
+            "sensitivity {}/{}: {group} {:.1} % of frames moved, mean KL {:.3e}",
+            bar.position() + 1,
+            bar.length().unwrap_or(0),
+            100.0 * moved.disagreement,
+            moved.mean_kl
+        ));
         rows.push(Group {
             group,
             part,

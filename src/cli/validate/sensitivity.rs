@@ -25,12 +25,12 @@ pub fn run(a: &ValidateArgs, t: Thresholds, split: Split) -> anyhow::Result<Exit
             Ok(if s.recommended.is_some() {
                 ExitCode::SUCCESS
             } else {
-                ExitCode::from(1)
+                ExitCode::from(crate::cli::exit::FAIL)
             })
         }
         Err(e) => {
             eprintln!("error: the sensitivity sweep could not run: {e:#}");
-            Ok(ExitCode::from(2))
+            Ok(ExitCode::from(crate::cli::exit::COULD_NOT_RUN))
         }
     }
 }
@@ -71,6 +71,7 @@ fn sweep(a: &ValidateArgs, t: Thresholds, split: Split, out: &Path) -> anyhow::R
     let (frames, bar) = frames_and_bar(
         a,
         split,
+        ("sensitivity", a.group_by.plural()),
         &format!(
             "sensitivity {{bar:40}} {{pos}}/{{len}} {} {{elapsed}} (eta {{eta}}) {{msg}}",
             a.group_by.plural()
