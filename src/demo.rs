@@ -566,6 +566,7 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
                         overrides: Vec::new(),
                         contract: None,
                         threads: 0,
+                        imatrix: None,
                     },
                     &hidden(),
                 )

@@ -3,6 +3,7 @@
 
 pub mod action;
 pub mod artifact;
+pub mod calibrate;
 pub mod cli;
 pub mod data;
 pub mod demo;

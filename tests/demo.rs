@@ -1227,4 +1227,91 @@ fn the_quick_demo_on_the_pretrained_base_steers() {
             goto(1)
         );
     }
+
+    // Calibration on this policy's train frames (the merged folder: exported to F32 first, in
+    // a staging folder that goes away): every text and (with --vision) vision weight, and an
+    // export with it that is another file than the plain Q4_K_M (an ignored imatrix would give
+    // the same bytes).
+    // Whether it drifts less is not asserted: on this policy it moves one to three of the 145
+    // val frames either way (docs/calibrate.md).
+    let im = tmp.path().join("demo.imatrix.gguf");
+    let ims = path(&im);
+    let said = expect(
+        &[
+            "calibrate",
+            "--model",
+            &merged,
+            "--data",
+            &data,
+            "--vision",
+            "--out",
+            &ims,
+        ],
+        0,
+    );
+    assert!(said.contains("frames"), "{said}");
+    assert!(!tmp
+        .path()
+        .join("demo.imatrix.gguf.f32-export.partial")
+        .exists());
+    let m = litevla::calibrate::Imatrix::read(&im).unwrap();
+    for w in [
+        "blk.0.attn_q.weight",
+        "blk.1.ffn_down.weight",
+        "v.blk.0.attn_q.weight",
+    ] {
+        assert!(
+            m.entries.contains_key(w),
+            "no {w} in {:?}",
+            m.entries.keys()
+        );
+    }
+    let train = litevla::data::Dataset::open(&data)
+        .unwrap()
+        .rows(litevla::data::Split::Train)
+        .unwrap()
+        .count();
+    assert_eq!(m.provenance["frames"], train.to_string());
+    assert_eq!(m.provenance["split"], "train");
+    let cal = tmp.path().join("cal");
+    let cals = path(&cal);
+    expect(
+        &[
+            "export",
+            "--model",
+            &merged,
+            "--quant",
+            "q4_k_m",
+            "--name",
+            "demo",
+            "--imatrix",
+            &ims,
+            "--out",
+            &cals,
+        ],
+        0,
+    );
+    let sha = |p: &Path| litevla::artifact::FileDigest::of(p).unwrap().sha256;
+    let cal_q4 = cal.join("demo-q4_k_m.gguf");
+    assert_ne!(sha(&cal_q4), sha(Path::new(&q4)));
+    // The gate's record names the imatrix and the frames it was calibrated on.
+    let v = tmp.path().join("v-cal");
+    let o = litevla(&[
+        "validate",
+        "--reference",
+        &merged,
+        "--candidate",
+        &path(&cal_q4),
+        "--data",
+        &data,
+        "--out",
+        &path(&v),
+    ]);
+    assert!(matches!(o.status.code(), Some(0 | 1)), "{o:?}");
+    let rec = json(&v.join("release.json"));
+    assert_eq!(rec["imatrix"]["file"]["sha256"], sha(&im).as_str());
+    assert_eq!(
+        rec["imatrix"]["calibration"]["frames_sha256"],
+        m.provenance["frames_sha256"].as_str()
+    );
 }

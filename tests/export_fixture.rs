@@ -172,6 +172,7 @@ fn export_matches_stock_convert() {
             overrides: vec![],
             contract: None,
             threads: 2,
+            imatrix: None,
         };
         let r = export(&opts, &ProgressBar::hidden()).unwrap();
         let q = quant.suffix();
@@ -221,6 +222,7 @@ fn real_text_export_matches_unpatched_stock_convert() {
         overrides: vec![],
         contract: None,
         threads: 2,
+        imatrix: None,
     };
     let r = export(&opts, &ProgressBar::hidden()).unwrap();
     let mut differences = Vec::new();
@@ -253,6 +255,7 @@ fn try_export(model: &Path, out: &Path, quant: Quant, overrides: &[&str]) -> lit
         overrides: overrides.iter().map(|o| o.parse().unwrap()).collect(),
         contract: None,
         threads: 2,
+        imatrix: None,
     };
     export(&opts, &ProgressBar::hidden()).map(|_| ())
 }
@@ -356,6 +359,7 @@ fn action_contract_travels_as_litevla_keys() {
         overrides: vec![],
         contract: None,
         threads: 2,
+        imatrix: None,
     };
     let r = export(&opts, &ProgressBar::hidden()).unwrap();
     let content = Content::read(&mut std::fs::File::open(&r.text).unwrap()).unwrap();

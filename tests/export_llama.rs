@@ -51,6 +51,7 @@ fn stock_llama_cpp_runs_the_export_like_candle() {
         overrides: vec![],
         contract: None,
         threads: 2,
+        imatrix: None,
     };
     let f32_files = export(&opts(Quant::F32), &ProgressBar::hidden()).unwrap();
     // Q4_K_M with the override hook: every ffn_down forced to Q8_0.

@@ -25,6 +25,7 @@ fn fidelity_scores_files_of_the_tiny_scaffold() {
             overrides: vec![],
             contract: None,
             threads: 2,
+            imatrix: None,
         };
         export(&opts, &ProgressBar::hidden()).unwrap().text
     };

@@ -159,6 +159,7 @@ fn merged_checkpoint_gives_the_adapter_models_logits_and_exports() {
             overrides: vec![],
             contract: None,
             threads: 2,
+            imatrix: None,
         },
         &ProgressBar::hidden(),
     )

@@ -414,6 +414,7 @@ fn cyclone_peer_gets_stamped_commands_from_the_exported_gguf_and_zeros_on_sigint
             overrides: vec![],
             contract: None,
             threads: 2,
+            imatrix: None,
         },
         &indicatif::ProgressBar::hidden(),
     )

@@ -63,6 +63,7 @@ fn fixture() -> &'static Fixture {
                 overrides: vec![],
                 contract,
                 threads: 2,
+                imatrix: None,
             };
             export(&opts, &hidden).unwrap().text
         };

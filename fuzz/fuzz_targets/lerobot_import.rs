@@ -10,7 +10,7 @@ mod lerobot_dir;
 
 use indicatif::ProgressBar;
 use libfuzzer_sys::fuzz_target;
-use litevla::data::lerobot::{import_lerobot, ImportOptions};
+use litevla::data::lerobot::{as_f64, import_lerobot, ImportOptions};
 use litevla::data::{Dataset, Row, Split};
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::record::reader::RowIter;
@@ -37,24 +37,6 @@ fn confined(info: &[u8]) -> bool {
                 .components()
                 .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
         })
-    })
-}
-
-/// A numeric parquet value as f64, whatever its physical type.
-fn number(f: &Field) -> Option<f64> {
-    Some(match f {
-        Field::Float(x) => *x as f64,
-        Field::Double(x) => *x,
-        Field::Float16(x) => f32::from(*x) as f64,
-        Field::Byte(x) => *x as f64,
-        Field::Short(x) => *x as f64,
-        Field::Int(x) => *x as f64,
-        Field::Long(x) => *x as f64,
-        Field::UByte(x) => *x as f64,
-        Field::UShort(x) => *x as f64,
-        Field::UInt(x) => *x as f64,
-        Field::ULong(x) => *x as f64,
-        _ => return None,
     })
 }
 
@@ -86,10 +68,10 @@ fn source_rows(path: &Path, opts: &ImportOptions) -> Vec<(f64, f64, Vec<f64>)> {
                 .unwrap_or_else(|| panic!("column {name} is in the row"))
         };
         let action = match get(&opts.action_key) {
-            Field::ListInternal(l) => l.elements().iter().map(number).collect(),
-            scalar => number(scalar).map(|x| vec![x]),
+            Field::ListInternal(l) => l.elements().iter().map(as_f64).collect(),
+            scalar => as_f64(scalar).map(|x| vec![x]),
         };
-        let n = |c: &str| number(get(c)).unwrap_or_else(|| panic!("{c} is a number"));
+        let n = |c: &str| as_f64(get(c)).unwrap_or_else(|| panic!("{c} is a number"));
         let action = action.expect("the action is numeric");
         (n("episode_index"), n("frame_index"), action)
     })

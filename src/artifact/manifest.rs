@@ -34,6 +34,26 @@ pub struct Manifest {
     pub overrides: Vec<String>,
     pub contract: Option<String>,
     pub seconds: f64,
+    /// The importance matrix the text file was quantized with (`export --imatrix`); absent
+    /// from manifests without one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imatrix: Option<ImatrixRef>,
+}
+
+/// An importance matrix as the export manifest and the release record name it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImatrixRef {
+    /// The file as given to `--imatrix`, its size and sha256.
+    pub file: FileDigest,
+    /// Weights it holds statistics for.
+    pub entries: usize,
+    pub datasets: Vec<String>,
+    pub chunk_count: u32,
+    pub chunk_size: u32,
+    /// What `litevla calibrate` recorded of its run (the model's and the frames' sha256, the
+    /// split, the answer weight); empty for a stock llama-imatrix file.
+    pub calibration: std::collections::BTreeMap<String, String>,
 }
 
 /// What [`Manifest::check_pair`] found, for the caller to log or to reuse the digests.
@@ -159,6 +179,7 @@ pub(crate) mod tests {
             overrides: vec![],
             contract: None,
             seconds: 0.0,
+            imatrix: None,
         }
     }
 

@@ -4,7 +4,7 @@
 
 pub mod manifest;
 
-pub use manifest::{Manifest, OutputFile, PairCheck, TensorRow};
+pub use manifest::{ImatrixRef, Manifest, OutputFile, PairCheck, TensorRow};
 
 /// GGUF key holding the whole action contract: export writes it, the runtime reads it.
 pub const CONTRACT_KEY: &str = "litevla.contract.json";
@@ -107,6 +107,22 @@ pub fn hash_path(path: &Path) -> Result<String> {
     let mut listing = String::new();
     for (rel, p) in files {
         listing.push_str(&format!("{}  {rel}\n", FileDigest::of(&p)?.sha256));
+    }
+    Ok(sha256_hex(listing.as_bytes()))
+}
+
+/// sha256 of the `sha256sum`-style listing (`HASH  IMAGE\n`, paths relative to the dataset
+/// folder `root`, in the order given) of a dataset's frames: which frames a verdict was reached
+/// on, or an importance matrix calibrated on.
+pub fn frames_sha256<'a>(
+    root: &Path,
+    images: impl IntoIterator<Item = &'a Path>,
+) -> Result<String> {
+    let mut listing = String::new();
+    for image in images {
+        let rel = image.strip_prefix(root).unwrap_or(image);
+        let sha = FileDigest::of(image)?.sha256;
+        listing.push_str(&format!("{sha}  {}\n", rel.display()));
     }
     Ok(sha256_hex(listing.as_bytes()))
 }

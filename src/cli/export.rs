@@ -34,6 +34,10 @@ pub struct ExportArgs {
     /// Action contract to embed (default: action_contract.json in the model folder, if any).
     #[arg(long)]
     pub contract: Option<PathBuf>,
+    /// An importance matrix for the quantizer runs (`litevla calibrate`'s output, or stock
+    /// llama-imatrix's GGUF or legacy .dat); its sha256 goes into the manifest.
+    #[arg(long)]
+    pub imatrix: Option<PathBuf>,
     /// Quantizer threads.
     #[arg(long, default_value_t = 2)]
     pub threads: i32,
@@ -53,6 +57,11 @@ pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
     if let Some(f) = &a.tensor_type_file {
         overrides.extend(read_overrides(f)?);
     }
+    let imatrix = a
+        .imatrix
+        .as_ref()
+        .map(|p| crate::calibrate::Imatrix::read(p)?.importance(p, &p.display().to_string()))
+        .transpose()?;
     let opts = ExportOptions {
         model: a.model.clone(),
         out_dir: a.out,
@@ -62,6 +71,7 @@ pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
         overrides,
         contract: a.contract,
         threads: a.threads,
+        imatrix,
     };
     let r = export(&opts, &bar).with_context(|| format!("exporting {}", a.model.display()))?;
     bar.finish_and_clear();

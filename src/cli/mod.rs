@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_train;
+mod calibrate;
 mod data;
 mod demo;
 mod export;
@@ -63,6 +64,7 @@ pub enum Command {
     Merge(merge::MergeArgs),
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
+    Calibrate(calibrate::CalibrateArgs),
     /// End-to-end latency of a policy (GGUF pair or checkpoint), with peers; see docs/runtime.md.
     Bench(bench::BenchArgs),
     /// The action-drift gate: reference vs candidate on held-out frames (exit 0 pass, 1 fail,
@@ -123,6 +125,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::FineTune(a) => fine_tune::run(a),
         Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
         Command::Validate(a) => validate::run(a),
         Command::Verify(a) => verify::run(a),
         Command::Release(a) => release::run(a),

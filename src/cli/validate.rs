@@ -48,6 +48,10 @@ pub struct ValidateArgs {
     /// (a sixth of the passes on SmolVLM-256M: 45 groups instead of 285).
     #[arg(long, value_enum, default_value = "tensor", requires = "sensitivity")]
     pub group_by: GroupBy,
+    /// With `--sensitivity`: quantize the text file with this importance matrix (`litevla
+    /// calibrate`) in every run, so the search starts from the calibrated Q4_K_M.
+    #[arg(long, requires = "sensitivity")]
+    pub imatrix: Option<PathBuf>,
     /// Skip stage attribution even when an F32 GGUF is beside the candidate.
     #[arg(long)]
     pub no_f32: bool,

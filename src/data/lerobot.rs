@@ -259,7 +259,9 @@ fn field<'a>(row: &'a Row, name: &str) -> Option<&'a Field> {
         .map(|(_, f)| f)
 }
 
-fn as_f64(f: &Field) -> Option<f64> {
+/// A numeric parquet value as f64, whatever its physical type (the fuzz target reads the
+/// source rows with it too).
+pub fn as_f64(f: &Field) -> Option<f64> {
     Some(match f {
         Field::Float(x) => *x as f64,
         Field::Double(x) => *x,

@@ -56,6 +56,8 @@ pub struct ExportOptions {
     /// Default: `action_contract.json` beside the weights, when there is one.
     pub contract: Option<PathBuf>,
     pub threads: i32,
+    /// An importance matrix for the quantizer runs (`--imatrix`).
+    pub imatrix: Option<quantize::Importance>,
 }
 
 pub struct ExportReport {
@@ -219,6 +221,19 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         }
     }
     check_shapes(&cfg, &weights_path, &hf_names)?;
+    let quantized = [opts.quant, mmproj_quant]
+        .iter()
+        .any(|q| q.llama_ftype().is_some());
+    if opts.imatrix.is_some() && !quantized {
+        return Err(Error::Usage {
+            flag: "--imatrix".into(),
+            msg: format!(
+                "an importance matrix weights quantization; a {} / mmproj {} export is not quantized",
+                opts.quant.suffix(),
+                mmproj_quant.suffix()
+            ),
+        });
+    }
 
     // Every override must hit a tensor that a quantizer run will see.
     let quantized_names: Vec<&str> = [(opts.quant, &text_plan), (mmproj_quant, &mm_plan)]
@@ -284,6 +299,8 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         staged.stage(&mm_path),
         staged.stage(&manifest_path),
     );
+    // One imatrix serves both runs: the quantizer looks each tensor up by name, and
+    // `litevla calibrate` collects the mmproj's `v.*` / `mm.*` weights beside the text ones.
     for (path, meta, plan, q) in [
         (&text_tmp, &text_meta, &text_plan, opts.quant),
         (&mm_tmp, &mm_meta, &mm_plan, mmproj_quant),
@@ -294,7 +311,16 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
             Some(ftype) => {
                 let f32_path = path.with_extension("f32.gguf");
                 let r = gguf::write_file(&f32_path, meta, &headers, |i| load(&plan[i])).and_then(
-                    |()| quantize::quantize(&f32_path, path, ftype, &opts.overrides, opts.threads),
+                    |()| {
+                        quantize::quantize(
+                            &f32_path,
+                            path,
+                            ftype,
+                            &opts.overrides,
+                            opts.imatrix.as_ref(),
+                            opts.threads,
+                        )
+                    },
                 );
                 let _ = std::fs::remove_file(&f32_path);
                 r?;
@@ -336,6 +362,7 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         overrides: opts.overrides.iter().map(TensorOverride::spec).collect(),
         contract: contract.map(|c| c.to_json()),
         seconds: t0.elapsed().as_secs_f64(),
+        imatrix: opts.imatrix.as_ref().map(|im| im.record.clone()),
     };
     let json = serde_json::to_string_pretty(&manifest)
         .map_err(|e| Error::Invalid(format!("manifest: {e}")))?;

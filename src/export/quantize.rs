@@ -110,17 +110,87 @@ impl std::str::FromStr for TensorOverride {
     }
 }
 
+/// An importance matrix as the quantizer takes it: per weight, the mean of x^2 per input
+/// column (`calibrate::Imatrix::importance` makes one from a file).
+#[derive(Debug, Clone)]
+pub struct Importance {
+    /// The `--imatrix` argument as typed: stock llama-quantize writes it into the file
+    /// (`quantize.imatrix.file`), so the same string gives the same bytes.
+    pub given_as: String,
+    pub weights: Vec<(String, Vec<f32>)>,
+    /// The first calibration dataset (`quantize.imatrix.dataset`).
+    pub dataset: Option<String>,
+    pub chunk_count: u32,
+    /// What the export manifest records of it.
+    pub record: crate::artifact::ImatrixRef,
+}
+
+/// A `llama_model_kv_override` (key and value cut to 127 bytes, as llama-quantize's strncpy).
+fn kv_override(key: &str, value: KvValue) -> sys::llama_model_kv_override {
+    fn fill(dst: &mut [std::ffi::c_char; 128], s: &str) {
+        for (d, b) in dst.iter_mut().zip(s.bytes().take(127)) {
+            *d = b as std::ffi::c_char;
+        }
+    }
+    // SAFETY: plain data; all-zero is an empty key and value.
+    let mut o: sys::llama_model_kv_override = unsafe { std::mem::zeroed() };
+    fill(&mut o.key, key);
+    match value {
+        KvValue::Int(v) => {
+            o.tag = sys::LLAMA_KV_OVERRIDE_TYPE_INT;
+            o.__bindgen_anon_1.val_i64 = v;
+        }
+        KvValue::Str(v) => {
+            o.tag = sys::LLAMA_KV_OVERRIDE_TYPE_STR;
+            // SAFETY: writing the union's string member of a zeroed value.
+            fill(unsafe { &mut o.__bindgen_anon_1.val_str }, v);
+        }
+    }
+    o
+}
+
+enum KvValue<'a> {
+    Int(i64),
+    Str(&'a str),
+}
+
+/// The metadata llama-quantize adds for an imatrix (tools/quantize/quantize.cpp, in its order).
+fn imatrix_overrides(im: &Importance) -> Vec<sys::llama_model_kv_override> {
+    let mut kv = vec![kv_override(
+        "quantize.imatrix.file",
+        KvValue::Str(&im.given_as),
+    )];
+    if let Some(d) = &im.dataset {
+        kv.push(kv_override("quantize.imatrix.dataset", KvValue::Str(d)));
+    }
+    kv.push(kv_override(
+        "quantize.imatrix.entries_count",
+        KvValue::Int(im.weights.len() as i64),
+    ));
+    if im.chunk_count > 0 {
+        kv.push(kv_override(
+            "quantize.imatrix.chunks_count",
+            KvValue::Int(im.chunk_count as i64),
+        ));
+    }
+    // The C side reads until an empty key.
+    kv.push(kv_override("", KvValue::Int(0)));
+    kv
+}
+
 fn cpath(p: &Path) -> Result<CString> {
     CString::new(p.as_os_str().as_encoded_bytes())
         .map_err(|_| Error::Invalid(format!("{}: path contains NUL", p.display())))
 }
 
-/// Quantizes GGUF `src` into `dst` (atomically) with llama.cpp ftype `ftype`.
+/// Quantizes GGUF `src` into `dst` (atomically) with llama.cpp ftype `ftype`, weighting the
+/// rounding by `imatrix` when given.
 pub fn quantize(
     src: &Path,
     dst: &Path,
     ftype: sys::llama_ftype,
     overrides: &[TensorOverride],
+    imatrix: Option<&Importance>,
     threads: i32,
 ) -> Result<()> {
     let tmp = crate::fsutil::temp_sibling(dst);
@@ -143,10 +213,34 @@ pub fn quantize(
         pattern: std::ptr::null(),
         type_: sys::GGML_TYPE_COUNT,
     });
+    let names: Vec<CString> = imatrix
+        .iter()
+        .flat_map(|im| &im.weights)
+        .map(|(n, _)| CString::new(n.as_str()))
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| Error::Invalid("imatrix tensor name contains NUL".into()))?;
+    let mut im_table: Vec<sys::llama_model_imatrix_data> = imatrix
+        .iter()
+        .flat_map(|im| &im.weights)
+        .zip(&names)
+        .map(|((_, v), n)| sys::llama_model_imatrix_data {
+            name: n.as_ptr(),
+            data: v.as_ptr(),
+            size: v.len(),
+        })
+        .collect();
+    // The C side reads until a NULL name.
+    im_table.push(sys::llama_model_imatrix_data {
+        name: std::ptr::null(),
+        data: std::ptr::null(),
+        size: 0,
+    });
+    let kv = imatrix.map(imatrix_overrides);
     // The quantizer's per-tensor log goes to tracing (visible with -v), not to stderr; its shape
     // fallbacks (one warning per tensor: hundreds on the 256M) go at debug level, leaving its
     // own summary line ("N of M tensor(s) required fallback quantization").
-    // SAFETY: plain C calls; every pointer (paths, patterns, table) outlives the call, and the
+    // SAFETY: plain C calls; every pointer (paths, patterns, tables, names, importance values,
+    // metadata overrides) outlives the call, and the
     // params struct comes from llama.cpp's own defaults.
     let rc = crate::llama_backend::with_llama_warnings_joined(is_fallback, || unsafe {
         let mut p = sys::llama_model_quantize_default_params();
@@ -154,6 +248,10 @@ pub fn quantize(
         p.nthread = threads;
         if !overrides.is_empty() {
             p.tt_overrides = table.as_ptr();
+        }
+        if let Some(kv) = &kv {
+            p.imatrix = im_table.as_ptr();
+            p.kv_overrides = kv.as_ptr();
         }
         sys::llama_model_quantize(c_src.as_ptr(), c_tmp.as_ptr(), &p)
     });

@@ -85,6 +85,10 @@ pub struct ReleaseRecord {
     pub data: DataRef,
     pub reference: ReferenceRef,
     pub figures: Figures,
+    /// The importance matrix the text file was quantized with, as its export manifest names it
+    /// (sha256, calibration frames' digest); absent when there was none, or no manifest.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imatrix: Option<crate::artifact::ImatrixRef>,
 }
 
 impl ReleaseRecord {
@@ -206,6 +210,7 @@ pub(crate) mod tests {
                 reference_refusals: 0,
                 candidate_refusals: 0,
             },
+            imatrix: None,
         }
     }
 

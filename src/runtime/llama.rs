@@ -18,6 +18,9 @@ use std::time::{Duration, Instant};
 
 pub use crate::artifact::CONTRACT_KEY;
 use crate::llama_backend::init_backend;
+
+mod all_positions;
+pub use all_positions::{EvalHook, Segment, TextEval};
 const CHAT_TEMPLATE_KEY: &str = "tokenizer.chat_template";
 
 /// Whether the linked ggml was compiled with AMX kernels (`-C target-cpu=native` on an AMX
@@ -50,6 +53,49 @@ fn cstring(s: &str, what: &str) -> Result<CString> {
 
 fn cpath(p: &Path) -> Result<CString> {
     cstring(&p.to_string_lossy(), &p.display().to_string())
+}
+
+impl Context {
+    /// A context on `model` (`text` names it in errors): `opts.n_ctx` positions, one batch of
+    /// up to 2048 of them, one sequence; `hook` sees every node llama.cpp computes.
+    fn new(
+        model: &Model,
+        text: &Path,
+        opts: &EngineOptions,
+        hook: Option<EvalHook>,
+    ) -> Result<Self> {
+        let threads = opts.threads() as i32;
+        let n_batch = opts.n_ctx.min(2048);
+        // SAFETY: plain-data params; the model is alive and outlives the context (the owners'
+        // drop order); the hook's user data outlives the context (EvalHook's contract).
+        let ctx = unsafe {
+            let mut p = sys::llama_context_default_params();
+            p.n_ctx = opts.n_ctx;
+            p.n_batch = n_batch;
+            p.n_ubatch = n_batch;
+            p.n_seq_max = 1;
+            p.n_threads = threads;
+            p.n_threads_batch = threads;
+            p.no_perf = true;
+            if opts.f32_kv_cache {
+                p.type_k = sys::GGML_TYPE_F32;
+                p.type_v = sys::GGML_TYPE_F32;
+                p.flash_attn_type = sys::LLAMA_FLASH_ATTN_TYPE_DISABLED;
+            }
+            if let Some(h) = hook {
+                p.cb_eval = h.callback;
+                p.cb_eval_user_data = h.user_data;
+            }
+            sys::llama_init_from_model(model.0.as_ptr(), p)
+        };
+        NonNull::new(ctx).map(Context).ok_or_else(|| {
+            Error::Invalid(format!(
+                "{}: llama.cpp could not create a context with n_ctx {}",
+                text.display(),
+                opts.n_ctx
+            ))
+        })
+    }
 }
 
 impl Model {
@@ -183,6 +229,19 @@ impl LlamaPolicy {
         expected: Option<&ActionContract>,
         opts: &EngineOptions,
     ) -> Result<Self> {
+        Self::open_with_hook(text, mmproj, expected, opts, None, None)
+    }
+
+    /// [`Self::open`] with `hook` watching every node the text context computes, and
+    /// `vision_hook` every node of mtmd's vision encoder.
+    fn open_with_hook(
+        text: &Path,
+        mmproj: &Path,
+        expected: Option<&ActionContract>,
+        opts: &EngineOptions,
+        hook: Option<EvalHook>,
+        vision_hook: Option<EvalHook>,
+    ) -> Result<Self> {
         init_backend();
         let model = Model::load(text, opts)?;
         let contract = gguf_contract(&model, text)?.ok_or_else(|| {
@@ -206,30 +265,7 @@ impl LlamaPolicy {
             })?;
         let threads = opts.threads() as i32;
         let n_batch = opts.n_ctx.min(2048);
-        // SAFETY: plain-data params; the model is alive and outlives the context (drop order).
-        let ctx = unsafe {
-            let mut p = sys::llama_context_default_params();
-            p.n_ctx = opts.n_ctx;
-            p.n_batch = n_batch;
-            p.n_ubatch = n_batch;
-            p.n_seq_max = 1;
-            p.n_threads = threads;
-            p.n_threads_batch = threads;
-            p.no_perf = true;
-            if opts.f32_kv_cache {
-                p.type_k = sys::GGML_TYPE_F32;
-                p.type_v = sys::GGML_TYPE_F32;
-                p.flash_attn_type = sys::LLAMA_FLASH_ATTN_TYPE_DISABLED;
-            }
-            sys::llama_init_from_model(model.0.as_ptr(), p)
-        };
-        let ctx = NonNull::new(ctx).map(Context).ok_or_else(|| {
-            Error::Invalid(format!(
-                "{}: llama.cpp could not create a context with n_ctx {}",
-                text.display(),
-                opts.n_ctx
-            ))
-        })?;
+        let ctx = Context::new(&model, text, opts, hook)?;
         let mm = cpath(mmproj)?;
         if !mmproj.is_file() {
             return Err(Error::ModelNotFound(format!(
@@ -243,6 +279,10 @@ impl LlamaPolicy {
             p.use_gpu = opts.mmproj_gpu;
             p.n_threads = threads;
             p.print_timings = false;
+            if let Some(h) = vision_hook {
+                p.cb_eval = h.callback;
+                p.cb_eval_user_data = h.user_data;
+            }
             sys::mtmd_init_from_file(mm.as_ptr(), model.0.as_ptr(), p)
         };
         let mtmd = NonNull::new(mtmd).map(Mtmd).ok_or_else(|| Error::Weights {
@@ -374,6 +414,17 @@ impl LlamaPolicy {
             .collect())
     }
 
+    /// Whether the frame's image chunks are one tile and its overview at the same size, so one
+    /// encode serves both: mtmd's idefics3 preprocessing (mtmd-image.cpp) makes grid_x*grid_y
+    /// tiles cropped from the refined image plus an overview resized from it; two image chunks
+    /// means a 1x1 grid, where the crop is the whole refined image and the resize to the same
+    /// size is a copy.
+    fn one_encode_serves_both(&self, images: &[*const sys::mtmd_input_chunk]) -> bool {
+        // SAFETY (closure): chunk pointers from the caller's live list.
+        let n_tok = |c| unsafe { sys::mtmd_input_chunk_get_n_tokens(c) };
+        self.reuse_tile_embedding && images.len() == 2 && n_tok(images[0]) == n_tok(images[1])
+    }
+
     /// Evaluates the prompt, returning (positions used, encode time, prefill time).
     fn prefill(&mut self, chunks: &Chunks) -> Result<(i32, Duration, Duration)> {
         let list = Self::chunk_list(chunks);
@@ -385,14 +436,7 @@ impl LlamaPolicy {
                 "the prompt must end with text (no logits after an image)".into(),
             ));
         }
-        // mtmd's idefics3 preprocessing (mtmd-image.cpp) makes grid_x*grid_y tiles cropped
-        // from the refined image plus an overview resized from it; two image chunks means a
-        // 1x1 grid, where the crop is the whole refined image and the resize to the same size
-        // is a copy: both chunks are the same pixels, so one encode serves both.
-        // SAFETY (closure): chunk pointers from the live list.
-        let n_tok = |c| unsafe { sys::mtmd_input_chunk_get_n_tokens(c) };
-        let reuse =
-            self.reuse_tile_embedding && images.len() == 2 && n_tok(images[0]) == n_tok(images[1]);
+        let reuse = self.one_encode_serves_both(&images);
         let (mut encode, mut prefill) = (Duration::ZERO, Duration::ZERO);
         let mut n_past: i32 = 0;
         let mut embd: Option<*mut f32> = None;

@@ -34,12 +34,6 @@ pub fn release_record(report: &Report, specs: &Specs, judged: &Judged) -> Result
     let contract_sha256 = report.contract_sha256.clone().ok_or_else(|| {
         Error::Invalid("a release record needs the action contract the gate used".into())
     })?;
-    let mut listing = String::new();
-    for f in judged.frames {
-        let rel = f.image.strip_prefix(judged.data).unwrap_or(&f.image);
-        let sha = FileDigest::of(&f.image)?.sha256;
-        listing.push_str(&format!("{sha}  {}\n", rel.display()));
-    }
     let files = [MANIFEST_FILE, SPLITS_FILE, FRAMES_FILE]
         .iter()
         .map(|f| Ok((f.to_string(), hash_path(&judged.data.join(f))?)))
@@ -74,7 +68,10 @@ pub fn release_record(report: &Report, specs: &Specs, judged: &Judged) -> Result
             max_frames: judged.max_frames,
             frames: judged.frames.len(),
             files,
-            frames_sha256: crate::artifact::sha256_hex(listing.as_bytes()),
+            frames_sha256: crate::artifact::frames_sha256(
+                judged.data,
+                judged.frames.iter().map(|f| f.image.as_path()),
+            )?,
         },
         reference: ReferenceRef {
             path: reference.model.clone(),
@@ -97,5 +94,16 @@ pub fn release_record(report: &Report, specs: &Specs, judged: &Judged) -> Result
             reference_refusals: refusals(0),
             candidate_refusals: refusals(1),
         },
+        imatrix: candidate_imatrix(text)?,
     })
+}
+
+/// What the export manifest beside `text` says of its importance matrix, when that manifest
+/// describes these very bytes (a manifest of an earlier export says nothing of this file).
+fn candidate_imatrix(text: &Path) -> Result<Option<crate::artifact::ImatrixRef>> {
+    let Some((_, m)) = crate::artifact::Manifest::beside(text)? else {
+        return Ok(None);
+    };
+    let same = m.text.digest.same_bytes(&FileDigest::of(text)?);
+    Ok(if same { m.imatrix } else { None })
 }

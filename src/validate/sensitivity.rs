@@ -17,7 +17,7 @@ use super::{
 use crate::action::{ActionCodec, ActionContract, DIMS};
 use crate::artifact::export_name;
 use crate::data::Split;
-use crate::export::quantize::{bits_per_weight, quantize, type_name, TensorOverride};
+use crate::export::quantize::{bits_per_weight, quantize, type_name, Importance, TensorOverride};
 use crate::export::{quantizable, tensor_types};
 use crate::policy::{Decision, Policy};
 use crate::report::{chart, write_chart, Axis, Bars, LineChart, Marker, Page, Series, Tone};
@@ -43,6 +43,9 @@ pub struct SensitivityOptions {
     pub engine: EngineOptions,
     /// Report folder; the recommended pair is written here too.
     pub out: PathBuf,
+    /// An importance matrix for every quantizer run (`--imatrix`): the sweep then ranks tensors
+    /// as the calibrated export quantizes them.
+    pub imatrix: Option<Importance>,
 }
 
 /// What the sweep quantizes at a time: one tensor (285 groups on SmolVLM-256M, one quantized
@@ -201,6 +204,9 @@ pub struct Sensitivity {
     pub recommended: Option<Candidate>,
     /// The recommended pair as written into the report folder.
     pub outputs: Vec<String>,
+    /// The importance matrix every text quantizer run used (`--imatrix`, as given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imatrix: Option<String>,
 }
 
 /// The reference's decisions (one pass, shared by every candidate) and how to judge others.
@@ -414,12 +420,14 @@ fn sweep(
         Part::Text => f32_pair.0,
         Part::Mmproj => f32_pair.1,
     };
+    // One imatrix serves both files (looked up by tensor name).
+    let imatrix = opts.imatrix.as_ref();
     // Quantizes both files of the pair into `dir/stem*.gguf`.
     let make = |stem: &str, ftype: sys::llama_ftype, ov: &[TensorOverride]| -> Result<_> {
         let text = work.join(format!("{stem}.gguf"));
         let mmproj = work.join(format!("mmproj-{stem}.gguf"));
-        quantize(f32_pair.0, &text, ftype, ov, threads)?;
-        quantize(f32_pair.1, &mmproj, ftype, ov, threads)?;
+        quantize(f32_pair.0, &text, ftype, ov, imatrix, threads)?;
+        quantize(f32_pair.1, &mmproj, ftype, ov, imatrix, threads)?;
         Ok((text, mmproj))
     };
     let q4km = sys::LLAMA_FTYPE_MOSTLY_Q4_K_M;
@@ -496,7 +504,7 @@ fn sweep(
             "group-{}",
             src(part).file_name().unwrap_or_default().to_string_lossy()
         ));
-        quantize(src(part), &one, q4km, &ov, threads)?;
+        quantize(src(part), &one, q4km, &ov, imatrix, threads)?;
         let pair = match part {
             Part::Text => (one.as_path(), f32_pair.1),
             Part::Mmproj => (f32_pair.0, one.as_path()),
@@ -627,7 +635,7 @@ fn sweep(
             (f32_pair.1, format!("mmproj-{name}-q4_k_m.gguf")),
         ] {
             let to = opts.out.join(to);
-            quantize(from, &to, q4km, &ov, threads)?;
+            quantize(from, &to, q4km, &ov, imatrix, threads)?;
             outputs.push(to.display().to_string());
         }
     }
@@ -647,14 +655,20 @@ fn sweep(
         search,
         recommended,
         outputs,
+        imatrix: opts.imatrix.as_ref().map(|im| im.given_as.clone()),
     })
 }
 
 /// The command that reproduces the recommended pair from the checkpoint.
 pub fn reproduce_command(s: &Sensitivity, out: &Path) -> String {
     let name = export_name(Path::new(&s.f32_text));
+    let imatrix = s
+        .imatrix
+        .as_ref()
+        .map(|f| format!(" --imatrix {f}"))
+        .unwrap_or_default();
     format!(
-        "litevla export --model <the checkpoint the F32 pair came from> --name {name} --quant q4_k_m --mmproj-quant q4_k_m --tensor-type-file {}",
+        "litevla export --model <the checkpoint the F32 pair came from> --name {name} --quant q4_k_m --mmproj-quant q4_k_m{imatrix} --tensor-type-file {}",
         out.join("overrides.txt").display()
     )
 }

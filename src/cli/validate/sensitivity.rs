@@ -67,6 +67,11 @@ fn sweep(a: &ValidateArgs, t: Thresholds, split: Split, out: &Path) -> anyhow::R
         thresholds: t,
         engine,
         out: out.to_path_buf(),
+        imatrix: a
+            .imatrix
+            .as_ref()
+            .map(|p| crate::calibrate::Imatrix::read(p)?.importance(p, &p.display().to_string()))
+            .transpose()?,
     };
     let (frames, bar) = frames_and_bar(
         a,
