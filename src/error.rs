@@ -49,6 +49,14 @@ pub enum Error {
 }
 
 impl Error {
+    /// A dataset problem at `location` (a file, or `file:line`).
+    pub fn dataset(location: impl AsRef<Path>, msg: impl Into<String>) -> Self {
+        Error::Dataset {
+            location: location.as_ref().display().to_string(),
+            msg: msg.into(),
+        }
+    }
+
     pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.as_ref().to_path_buf(),

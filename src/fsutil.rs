@@ -4,6 +4,11 @@ use crate::{Error, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+/// The whole of a UTF-8 text file, or an error naming it.
+pub fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+}
+
 /// A sibling of `path` used as the temporary name while writing it, so the final rename stays on
 /// one filesystem (and is atomic there).
 pub fn temp_sibling(path: &Path) -> PathBuf {
@@ -186,10 +191,7 @@ pub fn text_or_embedded(
     name: &str,
 ) -> Result<(String, String)> {
     match path {
-        Some(p) => Ok((
-            std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?,
-            p.display().to_string(),
-        )),
+        Some(p) => Ok((read_text(p)?, p.display().to_string())),
         None => Ok((embedded.to_string(), name.to_string())),
     }
 }

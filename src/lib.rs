@@ -21,6 +21,9 @@ pub mod report;
 pub mod ros;
 pub mod runtime;
 pub mod sim;
+pub mod stats;
+pub mod subprocess;
+pub mod thresholds;
 pub mod train;
 pub mod validate;
 

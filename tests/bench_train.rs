@@ -10,7 +10,7 @@ fn bench_train_runs_and_engines_agree_on_the_first_loss() {
     let tmp = tempfile::tempdir().unwrap();
     let (model, _) = common::model::tiny(tmp.path());
     let json = tmp.path().join("bench.json");
-    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"));
+    let mut cmd = common::bin();
     cmd.args([
         "bench-train",
         "--steps",

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::expect;
+use common::{expect, expect_in};
 use litevla::artifact::Manifest;
 use litevla::calibrate::Imatrix;
 use std::path::{Path, PathBuf};
@@ -58,18 +58,6 @@ fn f32_export(tmp: &Path, stock: &serde_json::Value) -> PathBuf {
     text
 }
 
-/// `litevla ARGS` run in `dir` (the imatrix is named relative to it, as stock was given it).
-fn litevla_in(dir: &Path, args: &[&str]) -> String {
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert_eq!(o.status.code(), Some(0), "litevla {args:?}:\n{text}");
-    text
-}
-
 #[test]
 fn export_with_an_imatrix_is_byte_identical_to_stock_llama_quantize() {
     let (dir, stock) = fixture();
@@ -86,15 +74,17 @@ fn export_with_an_imatrix_is_byte_identical_to_stock_llama_quantize() {
     let common = [
         "export", "--model", &b, "--quant", "q4_k_m", "--name", "base",
     ];
-    litevla_in(
+    // The imatrix is named relative to `work`, as stock was given it.
+    expect_in(
         &work,
         &[
             &common[..],
             &["--imatrix", "stock.imatrix.gguf", "--out", "cal"],
         ]
         .concat(),
+        0,
     );
-    litevla_in(&work, &[&common[..], &["--out", "plain"]].concat());
+    expect_in(&work, &[&common[..], &["--out", "plain"]].concat(), 0);
     let (cal, plain) = (
         work.join("cal/base-q4_k_m.gguf"),
         work.join("plain/base-q4_k_m.gguf"),

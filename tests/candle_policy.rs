@@ -1,25 +1,19 @@
 //! The candle reference behind the Policy seam: constrained decoding always yields a parsable
 //! action, and a contract made for another vocabulary is refused.
 
+mod common;
+
 use candle_core::Device;
 use litevla::action::{ActionContract, CodecKind, CodecRequest, Interval};
 use litevla::model::policy::CandlePolicy;
-use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
+use litevla::model::scaffold::WeightDtype;
 use litevla::model::LoadedModel;
 use litevla::policy::Policy;
 use std::path::Path;
 
 fn tiny(dir: &Path, seed: u64) -> LoadedModel {
-    write_scaffold(
-        Preset::Tiny,
-        dir,
-        seed,
-        WeightDtype::F32,
-        &indicatif::ProgressBar::hidden(),
-        false,
-    )
-    .unwrap();
-    LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap()
+    common::model::scaffold_tiny(dir, seed, WeightDtype::F32);
+    common::model::load_model(dir)
 }
 
 fn limits() -> [Interval; 2] {

@@ -368,10 +368,13 @@ fn stale_stats() {
         .save(&d)
         .unwrap();
     assert!(problems(&d).is_empty());
-    assert!(ds.stats().is_ok());
+    assert!(ActionStats::load_current(&ds).is_ok());
     set_line(&d, 1, &line(&d, 1).replace("0.0,", "0.01,"));
     expect_one(&d, "stats.json", None, |k| *k == ProblemKind::StaleStats);
-    assert!(ds.stats().unwrap_err().to_string().contains("rerun"));
+    assert!(ActionStats::load_current(&ds)
+        .unwrap_err()
+        .to_string()
+        .contains("rerun"));
 }
 
 #[test]
@@ -384,23 +387,16 @@ fn every_problem_is_reported_at_once() {
     assert_eq!(lines, vec![Some(1), Some(5), Some(6)]);
 }
 
-fn cli(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
 #[test]
 fn cli_exit_codes_and_output() {
     let (_t, d) = dataset();
     let ds = d.to_str().unwrap();
-    let ok = cli(&["data", "check", ds]);
+    let ok = common::litevla(&["data", "check", ds]);
     let out = String::from_utf8_lossy(&ok.stdout);
     assert!(ok.status.success(), "{out}");
     assert!(out.contains("frames") && out.contains(": ok"), "{out}");
     std::fs::remove_file(d.join("images/000001/000001.png")).unwrap();
-    let bad = cli(&["data", "check", ds]);
+    let bad = common::litevla(&["data", "check", ds]);
     let out = String::from_utf8_lossy(&bad.stdout);
     assert_eq!(bad.status.code(), Some(1), "{out}");
     assert!(

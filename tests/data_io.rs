@@ -234,7 +234,8 @@ fn stats_match_numpy() {
         assert_eq!(dim.histogram.iter().sum::<u64>(), actions.len() as u64);
     }
     s.save(&d).unwrap();
-    assert_eq!(ds.stats().unwrap(), s);
+    litevla::report::write_action_histograms(&s, &d).unwrap();
+    assert_eq!(ActionStats::load_current(&ds).unwrap(), s);
     let svg = std::fs::read_to_string(d.join("stats_angular_z.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("angular_z"));
     assert!(d.join("stats_linear_x.png").is_file());

@@ -300,10 +300,7 @@ fn cli_import_then_stats() {
     let t = tempfile::tempdir().unwrap();
     let out = t.path().join("out");
     let run = |args: &[&str]| {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
-            .args(args)
-            .output()
-            .unwrap();
+        let o = common::litevla(args);
         let text = String::from_utf8_lossy(&o.stdout).to_string();
         assert!(
             o.status.success(),
@@ -329,7 +326,7 @@ fn cli_import_then_stats() {
     let text = run(&["data", "stats", o, "--split", "all"]);
     assert!(text.contains("q99") && text.contains("angular_z"), "{text}");
     assert!(out.join("stats.json").exists() && out.join("stats_linear_x.svg").exists());
-    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+    let bad = common::bin()
         .args([
             "data",
             "import-lerobot",

@@ -5,7 +5,8 @@ mod common;
 
 use common::{expect, litevla};
 use litevla::export::quantize::type_name;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
@@ -47,21 +48,99 @@ fn every_lora_parameter_moved(out: &Path) {
     }
 }
 
+/// The quick demo on the scaffold route, run once for this test binary: what it printed and
+/// its first `demo.json`. It runs in `$CARGO_TARGET_TMPDIR/demo-scaffold` (`home`) and is kept
+/// as `demo-scaffold.pristine` (`out`), which tests read and copy and nothing changes.
+struct Demo {
+    out: PathBuf,
+    home: PathBuf,
+    stdout: String,
+    stderr: String,
+    manifest: serde_json::Value,
+}
+
+/// The shared run. Tests that only read it use `out` itself; a test that changes the folder
+/// works on a [`copy`], or [`in_place`] when it reruns the demo. A failed run fails every test
+/// that asks for it, without running again.
+fn scaffold_demo() -> &'static Demo {
+    static DEMO: OnceLock<Result<Demo, String>> = OnceLock::new();
+    let demo = DEMO.get_or_init(|| {
+        let home = Path::new(env!("CARGO_TARGET_TMPDIR")).join("demo-scaffold");
+        let out = home.with_extension("pristine");
+        for d in [&home, &out] {
+            if d.exists() {
+                std::fs::remove_dir_all(d).unwrap();
+            }
+        }
+        let run = litevla(&[
+            "demo",
+            "--quick",
+            "--scaffold",
+            "--out",
+            home.to_str().unwrap(),
+        ]);
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&run.stdout).into_owned(),
+            String::from_utf8_lossy(&run.stderr).into_owned(),
+        );
+        if !run.status.success() {
+            return Err(format!("the quick demo failed:\n{stdout}\n{stderr}"));
+        }
+        cp_a(&home, &out);
+        let manifest = json(&out.join("demo.json"));
+        Ok(Demo {
+            out,
+            home,
+            stdout,
+            stderr,
+            manifest,
+        })
+    });
+    demo.as_ref().unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn cp_a(from: &Path, to: &Path) {
+    let st = std::process::Command::new("cp")
+        .arg("-a")
+        .arg(from)
+        .arg(to)
+        .status()
+        .unwrap();
+    assert!(st.success(), "cp -a {} {}", from.display(), to.display());
+}
+
+/// A copy of the shared run in `tmp/demo`, for a test that changes it without rerunning the
+/// demo's stages (`demo.json` names files relative to the folder).
+fn copy(tmp: &Path) -> PathBuf {
+    let to = tmp.join("demo");
+    cp_a(&scaffold_demo().out, &to);
+    to
+}
+
+/// Runs `f` on the shared run in the folder it ran in, first restored from the pristine copy,
+/// one test at a time: stage keys hash the recipe, which names the run's absolute paths, so a
+/// rerun skips stages only there.
+fn in_place<T>(f: impl FnOnce(&Path) -> T) -> T {
+    static HOME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let demo = scaffold_demo();
+    // A test that failed while holding the lock left the folder changed; it is restored anyway.
+    let _turn = HOME.lock().unwrap_or_else(|e| e.into_inner());
+    std::fs::remove_dir_all(&demo.home).unwrap();
+    cp_a(&demo.out, &demo.home);
+    f(&demo.home)
+}
+
 #[test]
-fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("demo");
-    let o = out.to_str().unwrap();
-    let run = litevla(&["demo", "--quick", "--scaffold", "--out", o]);
-    let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(
-        run.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let m = json(&out.join("demo.json"));
+fn quick_demo_runs_every_stage_and_reports_the_table() {
+    let Demo {
+        out,
+        stdout,
+        stderr,
+        manifest: m,
+        ..
+    } = scaffold_demo();
     assert_eq!(
-        stage_names(&m),
+        stage_names(m),
         [
             "scaffold",
             "synthesize",
@@ -78,8 +157,7 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         ]
     );
     // stderr is piped, not a terminal: each stage says when it starts and ends, out of all.
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    let names = stage_names(&m);
+    let names = stage_names(m);
     for (i, name) in names.iter().enumerate() {
         let which = format!("demo: stage {}/{} {name}", i + 1, names.len());
         assert!(
@@ -95,9 +173,9 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         }
     }
     // Each stage names the hashes of what it consumed: the exports consumed the merge's output.
-    let merged = &stage(&m, "merge")["outputs"]["checkpoints/demo-merged"];
+    let merged = &stage(m, "merge")["outputs"]["checkpoints/demo-merged"];
     assert_eq!(
-        &stage(&m, "export q4_k_m")["inputs"]["checkpoints/demo-merged"],
+        &stage(m, "export q4_k_m")["inputs"]["checkpoints/demo-merged"],
         merged
     );
     // The table: expert, the constant baseline, FP32, and the three exports, with sizes, gate
@@ -141,7 +219,7 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     );
     let (mae, mae0) = (f(&fp32["mae"][0]), f(&fp32["baseline_mae"][0]));
     assert!(mae <= 0.5 * mae0, "linear_x MAE {mae} vs constant {mae0}");
-    every_lora_parameter_moved(&out);
+    every_lora_parameter_moved(out);
     // The F32 GGUF drives exactly like candle; the gate passes F32 and Q8_0.
     assert_eq!(table[3]["agreement_with_fp32"].as_f64(), Some(1.0));
     assert_eq!(table[3]["gate"], true);
@@ -163,47 +241,50 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
     ] {
         assert!(out.join(f).is_file(), "{f}");
     }
-    pages_open_in_a_browser(&out);
+    pages_open_in_a_browser(out);
+}
 
-    // Nothing changed: every stage is skipped and the outputs keep their hashes.
-    let again = litevla(&["demo", "--quick", "--scaffold", "--out", o]);
-    assert!(again.status.success());
-    let stderr = String::from_utf8_lossy(&again.stderr);
-    assert!(
-        stderr.contains("demo: stage 12/12 bench skipped: unchanged"),
-        "{stderr}"
-    );
-    let m2 = json(&out.join("demo.json"));
-    for (a, b) in m["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .zip(m2["stages"].as_array().unwrap())
-    {
-        assert_eq!(b["skipped"], true, "{}", b["name"]);
-        assert_eq!(a["outputs"], b["outputs"]);
-    }
+/// Nothing changed: every stage is skipped and the outputs keep their hashes.
+#[test]
+fn an_unchanged_rerun_skips_every_stage() {
+    in_place(|out| {
+        let again = litevla(&[
+            "demo",
+            "--quick",
+            "--scaffold",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(again.status.success());
+        let stderr = String::from_utf8_lossy(&again.stderr);
+        assert!(
+            stderr.contains("demo: stage 12/12 bench skipped: unchanged"),
+            "{stderr}"
+        );
+        let m2 = json(&out.join("demo.json"));
+        for (a, b) in scaffold_demo().manifest["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(m2["stages"].as_array().unwrap())
+        {
+            assert_eq!(b["skipped"], true, "{}", b["name"]);
+            assert_eq!(a["outputs"], b["outputs"]);
+        }
+    });
+}
 
-    // The gate on damaged candidates of the same merged model.
+/// The gate on damaged candidates of the demo's merged model.
+#[test]
+fn the_gate_fails_wrong_weights_and_refuses_a_wrong_contract() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = &scaffold_demo().out;
     let merged = out.join("checkpoints/demo-merged");
     let data = out.join("data/demo");
     let bad = tmp.path().join("bad");
     // 1. Wrong weights under the right contract: the untrained base exported with the
     // trained model's action contract. The gate must see it act differently: exit 1.
-    let e = litevla(&[
-        "export",
-        "--model",
-        out.join("checkpoints/tiny-base").to_str().unwrap(),
-        "--out",
-        bad.to_str().unwrap(),
-        "--name",
-        "untrained",
-        "--quant",
-        "q8_0",
-        "--contract",
-        merged.join("action_contract.json").to_str().unwrap(),
-    ]);
-    assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+    let untrained = untrained_candidate(out, &bad);
     let report = tmp.path().join("report-untrained");
     expect(
         &[
@@ -211,7 +292,7 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
             "--reference",
             merged.to_str().unwrap(),
             "--candidate",
-            bad.join("untrained-q8_0.gguf").to_str().unwrap(),
+            untrained.to_str().unwrap(),
             "--data",
             data.to_str().unwrap(),
             "--max-frames",
@@ -301,16 +382,50 @@ fn quick_demo_runs_every_stage_records_hashes_and_skips_unchanged_stages() {
         "{md}"
     );
     assert_eq!(json(&report.join("report.json"))["verdict"]["pass"], false);
+}
 
-    validate_flags_reach_the_gate(tmp.path(), &out);
-    sim_cli_reproduces_the_demo_rows(tmp.path(), &out);
-    sensitivity_promotes_tensors_until_the_gate_passes(tmp.path(), &out);
-    // The checks below change the demo folder: they come last.
-    recorded_hashes_are_the_files(&out);
-    a_missing_output_reruns_only_its_stage(&out);
-    a_changed_val_frame_reruns_its_consumers_only(&out);
-    force_reruns_every_stage_to_the_same_bytes(&out, &m);
-    a_failing_gate_makes_the_demo_exit_1(&out);
+#[test]
+fn validate_flags_reach_the_gate() {
+    let tmp = tempfile::tempdir().unwrap();
+    check_validate_flags(tmp.path(), &scaffold_demo().out);
+}
+
+#[test]
+fn sim_cli_reproduces_the_demo_rows() {
+    let tmp = tempfile::tempdir().unwrap();
+    check_sim_cli_rows(tmp.path(), &scaffold_demo().out);
+}
+
+#[test]
+fn sensitivity_promotes_tensors_until_the_gate_passes() {
+    let tmp = tempfile::tempdir().unwrap();
+    check_sensitivity(tmp.path(), &scaffold_demo().out);
+}
+
+#[test]
+fn recorded_hashes_are_the_files() {
+    check_recorded_hashes(&scaffold_demo().out);
+}
+
+#[test]
+fn a_missing_output_reruns_only_its_stage() {
+    in_place(check_missing_output);
+}
+
+#[test]
+fn a_changed_val_frame_reruns_its_consumers_only() {
+    in_place(check_changed_val_frame);
+}
+
+#[test]
+fn force_reruns_every_stage_to_the_same_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    check_force(&copy(tmp.path()), &scaffold_demo().manifest);
+}
+
+#[test]
+fn a_failing_gate_makes_the_demo_exit_1() {
+    in_place(check_failing_gate);
 }
 
 /// sha256 of a file, or of a folder as the run manifest defines it (the sha256 of its
@@ -350,7 +465,7 @@ fn sha256(path: &Path) -> String {
 
 /// Every hash in demo.json (each stage's inputs and outputs) and in each export manifest
 /// (its inputs, text GGUF and mmproj) is the sha256 of the file it names, as it is now.
-fn recorded_hashes_are_the_files(out: &Path) {
+fn check_recorded_hashes(out: &Path) {
     let m = json(&out.join("demo.json"));
     let mut checked = 0;
     for s in m["stages"].as_array().unwrap() {
@@ -480,7 +595,7 @@ fn rerun(out: &Path, extra: &[&str]) -> (Vec<String>, serde_json::Value) {
 
 /// A stage's own output gone: that stage alone reruns and writes it again; every other stage
 /// is skipped.
-fn a_missing_output_reruns_only_its_stage(out: &Path) {
+fn check_missing_output(out: &Path) {
     std::fs::remove_file(out.join("reports/bench.json")).unwrap();
     let (ran, m) = rerun(out, &[]);
     assert_eq!(ran, ["bench"]);
@@ -498,7 +613,7 @@ fn a_missing_output_reruns_only_its_stage(out: &Path) {
 /// every stage that reads the dataset reruns (fine-tune, the three validates, bench). The
 /// fine-tune trains on the train split only, so its adapter and contract come out byte-equal
 /// and nothing downstream of them (merge, the exports, sim) reruns.
-fn a_changed_val_frame_reruns_its_consumers_only(out: &Path) {
+fn check_changed_val_frame(out: &Path) {
     let data = out.join("data/demo");
     let val = split_episodes(&data, "val");
     let frames = std::fs::read_to_string(data.join("frames.jsonl")).unwrap();
@@ -543,7 +658,7 @@ fn a_changed_val_frame_reruns_its_consumers_only(out: &Path) {
 
 /// `--force` reruns every stage, even with nothing changed; the deterministic ones (all but
 /// the timed reports) write the same bytes as the first run.
-fn force_reruns_every_stage_to_the_same_bytes(out: &Path, first: &serde_json::Value) {
+fn check_force(out: &Path, first: &serde_json::Value) {
     let (ran, m) = rerun(out, &["--force"]);
     assert_eq!(ran, stage_names(first));
     for (a, b) in first["stages"]
@@ -561,7 +676,7 @@ fn force_reruns_every_stage_to_the_same_bytes(out: &Path, first: &serde_json::Va
 
 /// A gate verdict that fails (the Q8_0 report marked failed, recorded as that stage's output):
 /// the demo says so in demo.json and exits 1.
-fn a_failing_gate_makes_the_demo_exit_1(out: &Path) {
+fn check_failing_gate(out: &Path) {
     let rel = "reports/validate-q8_0/report.json";
     let mut r = json(&out.join(rel));
     assert_eq!(r["verdict"]["pass"], true);
@@ -587,6 +702,30 @@ fn a_failing_gate_makes_the_demo_exit_1(out: &Path) {
         .all(|s| s["skipped"] == true));
 }
 
+/// Wrong weights under the right contract: the demo's untrained base exported to `dir` at
+/// Q8_0 with the trained model's action contract.
+fn untrained_candidate(out: &Path, dir: &Path) -> PathBuf {
+    expect(
+        &[
+            "export",
+            "--model",
+            out.join("checkpoints/tiny-base").to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+            "--name",
+            "untrained",
+            "--quant",
+            "q8_0",
+            "--contract",
+            out.join("checkpoints/demo-merged/action_contract.json")
+                .to_str()
+                .unwrap(),
+        ],
+        0,
+    );
+    dir.join("untrained-q8_0.gguf")
+}
+
 /// `litevla validate` with `args`, writing to `tmp/name`: exit code and report.json.
 fn validate_cli(tmp: &Path, name: &str, args: &[&str]) -> (Option<i32>, serde_json::Value) {
     let report = tmp.join(name);
@@ -600,7 +739,7 @@ fn validate_cli(tmp: &Path, name: &str, args: &[&str]) -> (Option<i32>, serde_js
 /// validate's flags reach the gate: `--reference-adapter` (base + trained adapter is the
 /// merged model: full agreement), `--split` / `--stride` pick the frames (counted here from
 /// splits.json and frames.jsonl), and the threshold flags and file decide the verdict.
-fn validate_flags_reach_the_gate(tmp: &Path, out: &Path) {
+fn check_validate_flags(tmp: &Path, out: &Path) {
     let data = out.join("data/demo");
     let (data_s, base, merged) = (
         data.to_str().unwrap(),
@@ -660,9 +799,9 @@ fn validate_flags_reach_the_gate(tmp: &Path, out: &Path) {
     assert_eq!(code, Some(2), "{r}");
     assert!(r["error"].as_str().unwrap().contains("contract"), "{r}");
 
-    // The untrained candidate fails the default gate (above); loose thresholds pass it, from
+    // The untrained candidate fails the default gate; loose thresholds pass it, from
     // flags or from a file, and a flag overrides the file.
-    let bad = tmp.join("bad/untrained-q8_0.gguf");
+    let bad = untrained_candidate(out, &tmp.join("bad"));
     let cand = [
         "--reference",
         merged.to_str().unwrap(),
@@ -710,7 +849,7 @@ fn validate_flags_reach_the_gate(tmp: &Path, out: &Path) {
 /// demo data's train split), and the two policies given with
 /// `--policy` (the merged checkpoint in candle, the Q4_K_M GGUF in llama.cpp; the closed loop
 /// runs on simulated time, so both engines are deterministic here).
-fn sim_cli_reproduces_the_demo_rows(tmp: &Path, out: &Path) {
+fn check_sim_cli_rows(tmp: &Path, out: &Path) {
     let report = tmp.join("sim-cli");
     let merged = out.join("checkpoints/demo-merged");
     let q4 = out.join("export/demo-q4_k_m.gguf");
@@ -834,7 +973,7 @@ fn pages_open_in_a_browser(out: &Path) {
 /// `validate --sensitivity` on the untrained base under the trained contract: random weights
 /// decide on tiny logit margins, so an all-Q2_K file fails the gate and the search has to
 /// promote tensors to Q8_0 until it passes. Swept by tensor, then by layer.
-fn sensitivity_promotes_tensors_until_the_gate_passes(tmp: &Path, demo: &Path) {
+fn check_sensitivity(tmp: &Path, demo: &Path) {
     let model = tmp.join("untrained-model");
     std::fs::create_dir_all(&model).unwrap();
     for e in std::fs::read_dir(demo.join("checkpoints/tiny-base")).unwrap() {

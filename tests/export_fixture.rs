@@ -233,15 +233,7 @@ fn real_text_export_matches_unpatched_stock_convert() {
 
 fn tiny(dir: &Path) -> std::path::PathBuf {
     let model = dir.join("tiny");
-    write_scaffold(
-        Preset::Tiny,
-        &model,
-        3,
-        WeightDtype::F32,
-        &ProgressBar::hidden(),
-        false,
-    )
-    .unwrap();
+    common::model::scaffold_tiny(&model, 3, WeightDtype::F32);
     model
 }
 
@@ -343,7 +335,8 @@ fn cli_rejects_unknown_quant_types() {
 
 #[test]
 fn action_contract_travels_as_litevla_keys() {
-    use litevla::action::contract::{ActionContract, CodecRequest, Interval, CONTRACT_FILE};
+    use litevla::action::contract::{ActionContract, CONTRACT_FILE};
+    use litevla::action::{CodecRequest, Interval};
     let tmp = tempfile::tempdir().unwrap();
     let model = tiny(tmp.path());
     let tok = tokenizers::Tokenizer::from_file(model.join("tokenizer.json")).unwrap();

@@ -124,7 +124,6 @@ fn resume_after_kill_continues_from_the_checkpoint_to_the_uninterrupted_result()
     let whole = demo(&s.root, "whole", &extra);
     fine_tune(&whole, false, false).unwrap();
 
-    let bin = env!("CARGO_BIN_EXE_litevla");
     let mut args: Vec<String> = vec!["fine-tune".into()];
     for set in sets(&s.root, "killed", &extra) {
         args.push("--set".into());
@@ -150,7 +149,7 @@ fn resume_after_kill_continues_from_the_checkpoint_to_the_uninterrupted_result()
     let before = metrics(&killed);
     assert!(before.len() as u64 >= resumed_at, "{before:?}");
 
-    let out = std::process::Command::new(bin)
+    let out = common::bin()
         .args(["-v"])
         .args(&args)
         .arg("--resume")

@@ -9,7 +9,8 @@ use common::model::{
     fixtures, frame_logits, load, max_diff, set_b_pattern, tail_logits, tiny, tiny_with,
 };
 use indicatif::ProgressBar;
-use litevla::action::contract::{ActionContract, CodecRequest, Interval, CONTRACT_FILE};
+use litevla::action::contract::{ActionContract, CONTRACT_FILE};
+use litevla::action::{CodecRequest, Interval};
 use litevla::export::{export, ExportOptions, Quant};
 use litevla::model::lora::{
     LoraAdapter, LoraConfig, TargetModules, CONNECTOR_TARGETS, TEXT_TARGETS, VISION_TARGETS,
@@ -314,7 +315,7 @@ fn bad_adapters_are_errors_naming_the_tensor_or_option_and_write_nothing() {
     assert!(e.contains("use_dora"), "{e}");
 
     // The command: a clear message and a non-zero exit.
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+    let o = common::bin()
         .args(["merge", "--no-contract", "--base"])
         .arg(&base)
         .arg("--adapter")

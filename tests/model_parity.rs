@@ -1,9 +1,10 @@
 //! The candle SmolVLM against HF transformers: fixtures made by
 //! tests/fixtures/make_model_fixtures.py from the tiny scaffold (seed 0).
 
+mod common;
+
 use candle_core::{DType, Device, Tensor};
 use litevla::model::generate::{generate, GenerateOptions};
-use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use litevla::model::{LoadedModel, Mode};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
@@ -20,9 +21,7 @@ fn meta() -> serde_json::Value {
 /// The tiny scaffold the fixtures were made from, rebuilt here (same seed, same bytes).
 fn tiny() -> (tempfile::TempDir, LoadedModel) {
     let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("tiny");
-    let bar = indicatif::ProgressBar::hidden();
-    write_scaffold(Preset::Tiny, &dir, 0, WeightDtype::F32, &bar, false).unwrap();
+    let (dir, lm) = common::model::tiny(tmp.path());
     let bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
     let sha = format!("{:x}", Sha256::digest(&bytes));
     assert_eq!(
@@ -30,7 +29,6 @@ fn tiny() -> (tempfile::TempDir, LoadedModel) {
         meta()["checkpoint_sha256"].as_str().unwrap(),
         "the scaffold changed: regenerate the fixtures with make_model_fixtures.py"
     );
-    let lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
     (tmp, lm)
 }
 
@@ -178,7 +176,7 @@ fn one_tower_pass_for_a_1x1_grid_equals_encoding_both_tiles() {
 fn infer_cli_dump_matches_transformers() {
     let (tmp, _lm) = tiny();
     let dump = tmp.path().join("dump");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+    let out = common::bin()
         .args(["infer", "--model"])
         .arg(tmp.path().join("tiny"))
         .arg("--image")
@@ -213,7 +211,7 @@ fn infer_cli_dump_matches_transformers() {
 
 #[test]
 fn infer_cli_names_a_missing_model_and_fails() {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+    let out = common::bin()
         .args([
             "infer",
             "--model",

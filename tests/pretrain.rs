@@ -54,13 +54,6 @@ fn rows(dir: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-fn cli(args: &[String]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
 fn args_of(sets: Vec<String>) -> Vec<String> {
     let mut args = vec!["pretrain".to_string()];
     for s in sets {
@@ -126,7 +119,7 @@ fn resumes_to_the_same_loss(extra: &[&str]) {
     std::fs::write(killed.join("metrics.jsonl"), marked).unwrap();
     let mut resume = args.clone();
     resume.push("--resume".into());
-    let out = cli(&resume);
+    let out = common::litevla(&resume);
     assert!(
         out.status.success(),
         "{}",
@@ -210,7 +203,7 @@ fn assert_same_tensors(a: &Path, b: &Path) {
 
 /// Runs the CLI expecting failure before training: non-zero exit, the message, no output.
 fn fails_before_training(args: Vec<String>, out: &Path, want: &[&str]) {
-    let o = cli(&args);
+    let o = common::litevla(&args);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "succeeded: {err}");
     for w in want {

@@ -1,6 +1,8 @@
 //! Progress off a terminal: with stderr piped, a long command prints a plain line at a steady
 //! interval (count out of total, rate, ETA); `--quiet` prints none.
 
+mod common;
+
 use litevla::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
 use std::path::Path;
 
@@ -24,9 +26,8 @@ fn pretrain(root: &Path, out: &str, quiet: bool) -> (String, String) {
     ] {
         args.extend(["--set".to_string(), set]);
     }
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+    let o = common::bin()
         .args(&args)
-        .env("RAYON_NUM_THREADS", "2")
         .env(litevla::progress::INTERVAL_VAR, "0.05")
         .output()
         .unwrap();

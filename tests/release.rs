@@ -8,7 +8,8 @@ mod common;
 use candle_core::quantized::gguf_file::Content;
 use common::{expect, kill_when, litevla};
 use indicatif::ProgressBar;
-use litevla::action::contract::{ActionContract, CodecRequest, Interval, CONTRACT_FILE};
+use litevla::action::contract::{ActionContract, CONTRACT_FILE};
+use litevla::action::{CodecRequest, Interval};
 use litevla::artifact::{manifest_path, Manifest, PairCheck};
 use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use litevla::model::LoadedModel;
@@ -452,9 +453,8 @@ fn a_killed_merge_leaves_nothing_under_the_final_name_and_a_rerun_succeeds() {
     let points = ["staged", "weights", "side-files"];
     let mut left = Vec::new();
     for point in points {
-        let child = Command::new(env!("CARGO_BIN_EXE_litevla"))
+        let child = common::bin()
             .args(args)
-            .env("RAYON_NUM_THREADS", "2")
             .env("LITEVLA_FAILPOINT", format!("merge:{point}"))
             .current_dir(&run) // where a core dump would land, if enabled
             .stderr(std::process::Stdio::piped())

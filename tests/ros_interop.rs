@@ -8,6 +8,8 @@
 //! elsewhere, `LITEVLA_SKIP_ROS_INTEROP=1` skips. Without it the tests skip, except under
 //! `CI=true`, where they fail.
 
+mod common;
+
 use candle_core::Device;
 use image::{Rgb, RgbImage};
 use litevla::action::{Action, ActionContract, CodecRequest, Interval};
@@ -38,7 +40,7 @@ fn python() -> Option<PathBuf> {
     if !p.exists() {
         // Outside CI a missing peer skips (one line saying how to enable it); under CI it fails.
         assert!(
-            std::env::var("CI").as_deref() != Ok("true"),
+            !common::ci(),
             "{}: no interop venv under CI=true; {how}",
             p.display()
         );
@@ -162,7 +164,7 @@ impl Drop for NodeProc {
 /// `litevla run` on `domain`, loopback only, with the policy's values passed through
 /// untouched (limits are unit-tested), and a status line every second.
 fn node(model: &Path, domain: &str, stats: &Path, extra: &[&str]) -> NodeProc {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_litevla"))
+    let mut child = common::bin()
         .args([
             "run",
             "--model",

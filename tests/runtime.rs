@@ -360,7 +360,7 @@ fn bench_writes_the_report_for_both_engines() {
         let json = tmp.path().join("report.json");
         let svg = tmp.path().join("hist.svg");
         let html = tmp.path().join("bench.html");
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+        let out = common::bin()
             .arg("bench")
             .arg("--model")
             .arg(&model)
@@ -482,7 +482,7 @@ fn bench_peers_measure_stock_llama_mtmd_cli_and_transformers() {
     let python = common::model::python();
     let tmp = tempfile::tempdir().unwrap();
     let json = tmp.path().join("report.json");
-    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"));
+    let mut cmd = common::bin();
     cmd.args(["bench", "--runs", "2", "--warmup", "1", "--threads", "2"])
         .args(["--peers", "--peer-runs", "2"])
         .arg("--model")

@@ -2,6 +2,8 @@
 //! -> same bytes, the written files, the CLI, and the tokenizer against ids HF's AutoTokenizer
 //! produced on our tokenizer.json (fixtures from tests/fixtures/check_scaffold.py).
 
+mod common;
+
 use indicatif::ProgressBar;
 use litevla::model::scaffold::{
     self, parameter_count, tensor_inventory, tokenizer, write_scaffold, Preset, WeightDtype,
@@ -215,7 +217,7 @@ fn cli_writes_and_refuses_to_overwrite() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("ckpt");
     let run = |extra: &[&str]| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
+        common::bin()
             .args(["scaffold", "--preset", "tiny", "--seed", "3", "--out"])
             .arg(&out)
             .args(extra)

@@ -1,19 +1,8 @@
 //! `litevla sim` end to end through the binary.
 
-use std::process::Command;
+mod common;
 
-fn litevla(args: &[&str]) -> std::process::Output {
-    let out = Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .output()
-        .expect("run litevla");
-    assert!(
-        out.status.success(),
-        "litevla {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
+use common::{expect, litevla};
 
 #[test]
 fn render_writes_the_same_frame_and_plot_twice() {
@@ -21,20 +10,23 @@ fn render_writes_the_same_frame_and_plot_twice() {
     let (a, b) = (dir.path().join("a.png"), dir.path().join("b.png"));
     let svg = dir.path().join("p.svg");
     for out in [&a, &b] {
-        litevla(&[
-            "sim",
-            "render",
-            "--seed",
-            "3",
-            "--size",
-            "64",
-            "--step",
-            "2",
-            "--out",
-            out.to_str().unwrap(),
-            "--plot",
-            svg.to_str().unwrap(),
-        ]);
+        expect(
+            &[
+                "sim",
+                "render",
+                "--seed",
+                "3",
+                "--size",
+                "64",
+                "--step",
+                "2",
+                "--out",
+                out.to_str().unwrap(),
+                "--plot",
+                svg.to_str().unwrap(),
+            ],
+            0,
+        );
     }
     let img = image::open(&a).unwrap().into_rgb8();
     assert_eq!(img.dimensions(), (64, 64));
@@ -45,13 +37,19 @@ fn render_writes_the_same_frame_and_plot_twice() {
 #[test]
 fn render_rejects_a_step_past_the_end() {
     let dir = tempfile::tempdir().unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args([
-            "sim", "render", "--seed", "3", "--size", "16", "--step", "100000", "--out",
-        ])
-        .arg(dir.path().join("x.png"))
-        .output()
-        .unwrap();
+    let x = dir.path().join("x.png");
+    let out = litevla(&[
+        "sim",
+        "render",
+        "--seed",
+        "3",
+        "--size",
+        "16",
+        "--step",
+        "100000",
+        "--out",
+        x.to_str().unwrap(),
+    ]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--step 100000"));
     assert!(!dir.path().join("x.png").exists());
@@ -61,19 +59,22 @@ fn render_rejects_a_step_past_the_end() {
 fn expert_reports_its_success_rate() {
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("s.json");
-    let out = litevla(&[
-        "sim",
-        "expert",
-        "--episodes",
-        "6",
-        "--latency-ms",
-        "150",
-        "--json",
-        json.to_str().unwrap(),
-        "--plot-dir",
-        dir.path().join("plots").to_str().unwrap(),
-    ]);
-    assert!(String::from_utf8_lossy(&out.stdout).contains("150 ms latency"));
+    let text = expect(
+        &[
+            "sim",
+            "expert",
+            "--episodes",
+            "6",
+            "--latency-ms",
+            "150",
+            "--json",
+            json.to_str().unwrap(),
+            "--plot-dir",
+            dir.path().join("plots").to_str().unwrap(),
+        ],
+        0,
+    );
+    assert!(text.contains("150 ms latency"), "{text}");
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(s["episodes"], 6);
@@ -93,29 +94,35 @@ fn the_constant_baseline_drives_the_train_splits_median_command() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d");
     let d = data.to_str().unwrap();
-    litevla(&[
-        "data",
-        "synth",
-        "--out",
-        d,
-        "--episodes",
-        "5",
-        "--val-fraction",
-        "0.2",
-    ]);
+    expect(
+        &[
+            "data",
+            "synth",
+            "--out",
+            d,
+            "--episodes",
+            "5",
+            "--val-fraction",
+            "0.2",
+        ],
+        0,
+    );
     let out = dir.path().join("r");
-    litevla(&[
-        "sim",
-        "--data",
-        d,
-        "--constant-baseline",
-        "--episodes",
-        "4",
-        "--latency-ms",
-        "0",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    expect(
+        &[
+            "sim",
+            "--data",
+            d,
+            "--constant-baseline",
+            "--episodes",
+            "4",
+            "--latency-ms",
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        0,
+    );
     // The reference median, read straight from the files: train episodes are those not in val.
     let splits: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(data.join("splits.json")).unwrap()).unwrap();
@@ -154,10 +161,7 @@ fn the_constant_baseline_drives_the_train_splits_median_command() {
     assert_eq!(rows[1]["summary"]["episodes"], 4);
 
     // It needs a dataset to take the median of.
-    let bad = Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(["sim", "--constant-baseline", "--episodes", "1"])
-        .output()
-        .unwrap();
+    let bad = litevla(&["sim", "--constant-baseline", "--episodes", "1"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--data"));
 }

@@ -5,8 +5,10 @@
 //! widened (by at most one bin, and to include 0) so that 0 is the centre of a bin. A stop
 //! command then decodes to exactly 0 instead of creeping at half a bin.
 
-use super::codec::{answer_body, ActionCodec, Grammar, Refusal, TokenConstraint};
-use super::contract::{ActionContract, BinSpec, BinTokens, CodecRequest, CodecSpec, Interval};
+use super::codec::{answer_body, ActionCodec, Grammar, TokenConstraint};
+use super::contract::ActionContract;
+use super::refusal::Refusal;
+use super::spec::{BinSpec, BinTokens, CodecRequest, CodecSpec, Interval};
 use super::vocab::Vocab;
 use super::{Action, DIMS};
 use crate::{Error, Result};
@@ -63,31 +65,6 @@ pub(super) fn spec(
     })
 }
 
-/// Answer position -> dimension index, for an order that names every dimension once.
-fn positions_of(order: &[String]) -> std::result::Result<[usize; DIMS], String> {
-    let mut dims = [0; DIMS];
-    let mut seen = [false; DIMS];
-    let bad = || {
-        format!(
-            "bins codec: order {order:?} must name each of {:?} exactly once",
-            Action::NAMES
-        )
-    };
-    if order.len() != DIMS {
-        return Err(bad());
-    }
-    for (p, name) in order.iter().enumerate() {
-        let d = Action::NAMES
-            .iter()
-            .position(|n| n == name)
-            .filter(|&d| !seen[d])
-            .ok_or_else(bad)?;
-        seen[d] = true;
-        dims[p] = d;
-    }
-    Ok(dims)
-}
-
 /// The smallest widening of `r` (to include 0) for which 0 is the centre of one of `n` equal bins.
 fn zero_centred(r: Interval, n: u32) -> Interval {
     let (lo, hi) = ((r.min as f64).min(0.0), (r.max as f64).max(0.0));
@@ -96,35 +73,6 @@ fn zero_centred(r: Interval, n: u32) -> Interval {
     let k = ((-lo / (hi - lo)) * n - 0.5).round().clamp(0.0, n - 1.0);
     let w = (-lo / (k + 0.5)).max(hi / (n - k - 0.5));
     Interval::new((-(k + 0.5) * w) as f32, ((n - k - 0.5) * w) as f32)
-}
-
-pub(super) fn validate(c: &ActionContract, b: &BinSpec) -> std::result::Result<(), String> {
-    if b.n_bins < 2 || b.token_ids.len() != b.n_bins as usize {
-        return Err(format!(
-            "bins codec: {} token ids for {} bins",
-            b.token_ids.len(),
-            b.n_bins
-        ));
-    }
-    if b.ranges.len() != DIMS || !b.ranges.iter().all(Interval::is_valid) {
-        return Err(format!(
-            "bins codec: ranges {:?} must be {DIMS} intervals with min < max",
-            b.ranges
-        ));
-    }
-    positions_of(&b.order)?;
-    // Every bin must decode to an acceptable command, or a masked answer could be refused.
-    for (d, (r, lim)) in b.ranges.iter().zip(&c.limits).enumerate() {
-        let m = c.clamp_margin * lim.span();
-        if r.min < lim.min - m || r.max > lim.max + m {
-            return Err(format!(
-                "bins codec: {} range [{}, {}] reaches beyond the limits [{}, {}] by more than the \
-                 clamp margin",
-                c.action_names[d], r.min, r.max, lim.min, lim.max
-            ));
-        }
-    }
-    Ok(())
 }
 
 /// The bins codec, built from a validated contract.
@@ -153,7 +101,7 @@ impl BinCodec {
             .clone()
             .try_into()
             .map_err(|_| Error::Contract("bins codec: wrong number of ranges".into()))?;
-        let order = positions_of(&spec.order).map_err(Error::Contract)?;
+        let order = spec.positions().map_err(Error::Contract)?;
         let token_ids = spec.token_ids.clone();
         let bin_of = token_ids.iter().enumerate().map(|(i, &t)| (t, i)).collect();
         let mut slots = vec![token_ids.clone(); DIMS];

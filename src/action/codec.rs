@@ -1,6 +1,7 @@
 //! The codec abstraction shared by the bins and text codecs.
 
 use super::contract::ActionContract;
+use super::refusal::Refusal;
 use super::Action;
 use std::collections::BTreeMap;
 
@@ -9,36 +10,6 @@ use std::collections::BTreeMap;
 /// invalid) and generation must stop; the end token is included exactly when ending is allowed.
 pub trait TokenConstraint {
     fn allowed_next(&self, generated: &[u32]) -> Vec<u32>;
-}
-
-/// Why model output was not turned into motion.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum Refusal {
-    #[error("token {id} at position {position} is not allowed there")]
-    WrongToken { position: usize, id: u32 },
-    #[error("expected {expected} action tokens (plus the end token), got {got}")]
-    WrongCount { expected: usize, got: usize },
-    #[error("{dim} = {value} is outside the accepted range [{min}, {max}]")]
-    OutOfRange {
-        dim: &'static str,
-        value: f32,
-        min: f32,
-        max: f32,
-    },
-    #[error("{dim}: {text:?} is not a number in the codec's format")]
-    NotANumber { dim: &'static str, text: String },
-}
-
-impl Refusal {
-    /// A stable short name, for counters and reports.
-    pub fn kind(&self) -> &'static str {
-        match self {
-            Refusal::WrongToken { .. } => "wrong_token",
-            Refusal::WrongCount { .. } => "wrong_count",
-            Refusal::OutOfRange { .. } => "out_of_range",
-            Refusal::NotANumber { .. } => "not_a_number",
-        }
-    }
 }
 
 /// Continuous actions <-> token ids, as fixed by an [`ActionContract`].

@@ -2,7 +2,8 @@
 //! travels with checkpoints and GGUF files. Two artifacts agree on actions iff their contracts
 //! are equal.
 
-use super::codec::{ActionCodec, Refusal};
+use super::refusal::Refusal;
+use super::spec::{CodecSpec, Interval};
 use super::vocab::Vocab;
 use super::{Action, DIMS};
 use crate::{Error, Result};
@@ -14,130 +15,6 @@ use std::path::Path;
 pub const CONTRACT_VERSION: u32 = 1;
 /// File name of the contract beside a checkpoint.
 pub const CONTRACT_FILE: &str = "action_contract.json";
-/// SmolVLM's end-of-turn token, which ends every action.
-pub const DEFAULT_END_TOKEN: &str = "<end_of_utterance>";
-/// The bins codec by default takes the ordinary BPE tokens just below this one (for
-/// SmolVLM-256M: ids 48896..=49151). They are rare merges, so overwriting their meaning costs
-/// little, as OpenVLA does with the last 256 Llama ids.
-pub const DEFAULT_BLOCK_BELOW: &str = "<global-img>";
-
-/// A closed interval in a dimension's unit.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Interval {
-    pub min: f32,
-    pub max: f32,
-}
-
-impl Interval {
-    pub fn new(min: f32, max: f32) -> Self {
-        Interval { min, max }
-    }
-
-    pub fn span(&self) -> f32 {
-        self.max - self.min
-    }
-
-    pub fn is_valid(&self) -> bool {
-        self.min.is_finite() && self.max.is_finite() && self.min < self.max
-    }
-}
-
-/// Which codec a contract describes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum CodecKind {
-    #[default]
-    Bins,
-    Text,
-}
-
-/// Where the bins codec's tokens come from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum BinTokens {
-    /// The `n_bins` ids just below this token, ascending.
-    Below(String),
-    /// Exactly these ids, bin 0 first.
-    Ids(Vec<u32>),
-}
-
-/// What to build: the codec choice and its knobs (recipes deserialize this).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct CodecRequest {
-    pub kind: CodecKind,
-    pub n_bins: u32,
-    pub bin_tokens: BinTokens,
-    pub int_digits: u32,
-    pub decimals: u32,
-    pub end_token: String,
-    pub clamp_margin: f32,
-    /// The dimensions in the order the answer writes them (bins codec only). Putting
-    /// `angular_z` first lets the turn rate be read where a pretrained base states where
-    /// things are: at the first answer position (docs/recipes.md).
-    pub order: Vec<String>,
-}
-
-impl Default for CodecRequest {
-    fn default() -> Self {
-        CodecRequest {
-            kind: CodecKind::Bins,
-            n_bins: 256,
-            bin_tokens: BinTokens::Below(DEFAULT_BLOCK_BELOW.into()),
-            int_digits: 1,
-            decimals: 2,
-            end_token: DEFAULT_END_TOKEN.into(),
-            clamp_margin: 0.1,
-            order: natural_order(),
-        }
-    }
-}
-
-/// The bins codec: dimension `d` is normalized from `ranges[d]` to [-1, 1], clipped, and cut into
-/// `n_bins` equal bins; bin `i` is token `token_ids[i]` (the same block for every dimension).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct BinSpec {
-    pub n_bins: u32,
-    pub ranges: Vec<Interval>,
-    pub token_ids: Vec<u32>,
-    /// Answer position -> dimension name. Left out of the JSON when it is the natural order,
-    /// so contracts written before it existed still read, and still compare equal.
-    #[serde(default = "natural_order", skip_serializing_if = "is_natural_order")]
-    pub order: Vec<String>,
-}
-
-/// `Action::NAMES`: the order of the contract's own lists.
-fn natural_order() -> Vec<String> {
-    Action::NAMES.iter().map(|s| s.to_string()).collect()
-}
-
-fn is_natural_order(order: &[String]) -> bool {
-    order == Action::NAMES
-}
-
-/// The text codec: each dimension as `sign, int_digits digits, '.', decimals digits`, dimensions
-/// separated by `,`, then the end token; one token per character.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TextSpec {
-    pub int_digits: u32,
-    pub decimals: u32,
-    pub plus_id: u32,
-    pub minus_id: u32,
-    pub dot_id: u32,
-    pub separator_id: u32,
-    /// Ids of "0".."9".
-    pub digit_ids: Vec<u32>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum CodecSpec {
-    Bins(BinSpec),
-    Text(TextSpec),
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -159,48 +36,6 @@ pub struct ActionContract {
 }
 
 impl ActionContract {
-    /// Builds a contract for `vocab`. `quantiles` are the per-dimension q01/q99 of the training
-    /// actions; the bins codec needs them, the text codec ignores them.
-    pub fn build(
-        vocab: &dyn Vocab,
-        request: &CodecRequest,
-        limits: [Interval; DIMS],
-        quantiles: Option<[Interval; DIMS]>,
-    ) -> Result<Self> {
-        let end_token_id = vocab.token_to_id(&request.end_token).ok_or_else(|| {
-            Error::Contract(format!(
-                "end token {:?} is not in the vocabulary",
-                request.end_token
-            ))
-        })?;
-        let codec = match request.kind {
-            CodecKind::Bins => {
-                let q = quantiles.ok_or_else(|| {
-                    Error::Contract(
-                        "the bins codec needs the q01/q99 action ranges (run `litevla data stats`)"
-                            .into(),
-                    )
-                })?;
-                CodecSpec::Bins(super::bins::spec(vocab, request, &limits, &q)?)
-            }
-            CodecKind::Text => CodecSpec::Text(super::text::spec(vocab, request)?),
-        };
-        let mut contract = ActionContract {
-            contract_version: CONTRACT_VERSION,
-            action_names: Action::NAMES.iter().map(|s| s.to_string()).collect(),
-            units: Action::UNITS.iter().map(|s| s.to_string()).collect(),
-            limits: limits.to_vec(),
-            clamp_margin: request.clamp_margin,
-            end_token: request.end_token.clone(),
-            end_token_id,
-            token_fingerprint: String::new(),
-            codec,
-        };
-        contract.token_fingerprint = contract.fingerprint(vocab);
-        contract.validate()?;
-        Ok(contract)
-    }
-
     /// Every token id the codec can emit, ascending, end token included.
     pub fn used_token_ids(&self) -> Vec<u32> {
         let mut ids = vec![self.end_token_id];
@@ -215,7 +50,7 @@ impl ActionContract {
         ids
     }
 
-    fn fingerprint(&self, vocab: &dyn Vocab) -> String {
+    pub(super) fn fingerprint(&self, vocab: &dyn Vocab) -> String {
         let mut h = Sha256::new();
         for id in self.used_token_ids() {
             let tok = vocab.id_to_token(id).unwrap_or_default();
@@ -270,18 +105,10 @@ impl ActionContract {
             return bad("the codec's token ids (end token included) must be distinct".into());
         }
         match &self.codec {
-            CodecSpec::Bins(b) => super::bins::validate(self, b),
-            CodecSpec::Text(t) => super::text::validate(self, t),
+            CodecSpec::Bins(b) => b.check(&self.limits, self.clamp_margin),
+            CodecSpec::Text(t) => t.check(&self.limits),
         }
         .map_err(Error::Contract)
-    }
-
-    /// The codec this contract describes.
-    pub fn codec(&self) -> Result<Box<dyn ActionCodec + Send + Sync>> {
-        Ok(match &self.codec {
-            CodecSpec::Bins(_) => Box::new(super::bins::BinCodec::new(self.clone())?),
-            CodecSpec::Text(_) => Box::new(super::text::TextCodec::new(self.clone())?),
-        })
     }
 
     /// The smallest step the codec can express per dimension, in physical units (a bin's width,
@@ -326,7 +153,7 @@ impl ActionContract {
     }
 
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::fsutil::read_text(path)?;
         Self::from_json(&text, &path.display().to_string())
     }
 
@@ -416,6 +243,7 @@ fn json_diff(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::action::spec::{CodecKind, CodecRequest};
     use crate::action::vocab::fake::FakeVocab;
 
     pub(crate) fn limits() -> [Interval; DIMS] {

@@ -3,12 +3,17 @@
 pub mod bins;
 pub mod codec;
 pub mod contract;
+mod make;
+pub mod refusal;
+pub mod spec;
 pub mod text;
 pub mod vocab;
 
 pub use bins::BinCodec;
-pub use codec::{ActionCodec, Refusal, RefusalCounter, TokenConstraint};
-pub use contract::{ActionContract, BinTokens, CodecKind, CodecRequest, CodecSpec, Interval};
+pub use codec::{ActionCodec, RefusalCounter, TokenConstraint};
+pub use contract::ActionContract;
+pub use refusal::Refusal;
+pub use spec::{BinTokens, CodecKind, CodecRequest, CodecSpec, Interval};
 pub use text::TextCodec;
 pub use vocab::Vocab;
 

@@ -6,8 +6,10 @@
 //! token of its own, so one token per character is also how its vocabulary spells these strings.
 //! Trainers must still supervise the codec's ids (`encode`), not a re-tokenization of the text.
 
-use super::codec::{answer_body, ActionCodec, Grammar, Refusal, TokenConstraint};
-use super::contract::{ActionContract, CodecRequest, CodecSpec, TextSpec};
+use super::codec::{answer_body, ActionCodec, Grammar, TokenConstraint};
+use super::contract::ActionContract;
+use super::refusal::Refusal;
+use super::spec::{CodecRequest, CodecSpec, TextSpec};
 use super::vocab::Vocab;
 use super::{Action, DIMS};
 use crate::{Error, Result};
@@ -39,33 +41,6 @@ pub(super) fn spec(vocab: &dyn Vocab, request: &CodecRequest) -> Result<TextSpec
         separator_id: id(&SEPARATOR.to_string())?,
         digit_ids: (0..10).map(|d| id(&d.to_string())).collect::<Result<_>>()?,
     })
-}
-
-pub(super) fn validate(c: &ActionContract, t: &TextSpec) -> std::result::Result<(), String> {
-    if !(1..=3).contains(&t.int_digits) || !(1..=6).contains(&t.decimals) {
-        return Err(format!(
-            "text codec: int_digits {} must be 1..=3 and decimals {} 1..=6",
-            t.int_digits, t.decimals
-        ));
-    }
-    if t.digit_ids.len() != 10 {
-        return Err(format!(
-            "text codec: {} digit ids, need 10",
-            t.digit_ids.len()
-        ));
-    }
-    let largest = 10f32.powi(t.int_digits as i32) - 10f32.powi(-(t.decimals as i32));
-    if let Some(lim) = c
-        .limits
-        .iter()
-        .find(|l| l.min < -largest || l.max > largest)
-    {
-        return Err(format!(
-            "text codec: limits [{}, {}] do not fit {} integer digit(s)",
-            lim.min, lim.max, t.int_digits
-        ));
-    }
-    Ok(())
 }
 
 /// The text codec, built from a validated contract.
@@ -259,7 +234,7 @@ impl ActionCodec for TextCodec {
 mod tests {
     use super::*;
     use crate::action::contract::tests::limits;
-    use crate::action::contract::CodecKind;
+    use crate::action::spec::{CodecKind, Interval};
     use crate::action::vocab::fake::FakeVocab;
     use proptest::prelude::*;
 
@@ -296,10 +271,7 @@ mod tests {
             kind: CodecKind::Text,
             ..Default::default()
         };
-        let lim = [
-            super::super::contract::Interval::new(-0.505, 0.505),
-            super::super::contract::Interval::new(-1.0, 1.0),
-        ];
+        let lim = [Interval::new(-0.505, 0.505), Interval::new(-1.0, 1.0)];
         let c = TextCodec::new(
             ActionContract::build(&FakeVocab::smolvlm_like(), &req, lim, None).unwrap(),
         )

@@ -189,7 +189,7 @@ pub fn calibrate_frames(opts: &FrameOptions, bar: &ProgressBar) -> Result<(Imatr
 /// batch): at least two chunks of tokens are needed, as there.
 pub fn calibrate_text(opts: &TextOptions, bar: &ProgressBar) -> Result<(Imatrix, Summary)> {
     ensure_unquantized(&opts.text_gguf)?;
-    let text = std::fs::read_to_string(&opts.prompts).map_err(|e| Error::io(&opts.prompts, e))?;
+    let text = crate::fsutil::read_text(&opts.prompts)?;
     let collector = Collector::new(false);
     // SAFETY: as in calibrate_frames.
     let mut eval =

@@ -171,6 +171,7 @@ pub fn run(args: DataArgs) -> anyhow::Result<ExitCode> {
             let ds = Dataset::open(&dir)?;
             let stats = ActionStats::compute(&ds, split)?;
             stats.save(&dir)?;
+            crate::report::write_action_histograms(&stats, &dir)?;
             println!(
                 "{:<10} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
                 "action", "unit", "min", "max", "mean", "std", "q01", "q99"

@@ -12,25 +12,25 @@
 //! - Image features are parquet structs `{bytes, path}`; video features live only in the mp4s
 //!   and are decoded here through the `ffmpeg` binary.
 
+mod rows;
+mod video;
+
+pub use rows::as_f64;
+pub use video::FFMPEG_ENV;
+
 use super::manifest::{Camera, Manifest};
 use super::record::Record;
 use super::writer::{DatasetWriter, WriteSummary, WriterOptions};
 use crate::action::{Action, Interval, DIMS};
 use crate::{Error, Result};
+use ::parquet::record::Field;
 use image::RgbImage;
 use indicatif::ProgressBar;
-use parquet::file::reader::{FileReader, SerializedFileReader};
-use parquet::record::reader::RowIter;
-use parquet::record::{Field, Row};
-use parquet::schema::types::Type;
+use rows::{as_u64, as_vec, field, parquet_rows, SourceRow};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashMap};
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-
-/// Environment variable naming the ffmpeg binary (default: `ffmpeg` on PATH).
-pub const FFMPEG_ENV: &str = "LITEVLA_FFMPEG";
+use video::{ensure_ffmpeg, VideoFrames, VideoSpan};
 
 #[derive(Debug, Clone)]
 pub struct ImportOptions {
@@ -68,23 +68,16 @@ impl ImportOptions {
 
 /// The non-blank lines of a JSON-lines file as (0-based line index, value).
 fn jsonl_rows(path: &Path) -> Result<Vec<(usize, Value)>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::fsutil::read_text(path)?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, line)| {
             serde_json::from_str(line)
                 .map(|v| (i, v))
-                .map_err(|e| err(path, format!("line {}: {e}", i + 1)))
+                .map_err(|e| Error::dataset(path, format!("line {}: {e}", i + 1)))
         })
         .collect()
-}
-
-fn err(location: impl AsRef<Path>, msg: impl Into<String>) -> Error {
-    Error::Dataset {
-        location: location.as_ref().display().to_string(),
-        msg: msg.into(),
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -105,20 +98,20 @@ struct Info {
 
 fn read_info(src: &Path) -> Result<Info> {
     let path = src.join("meta/info.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-    let v: Value = serde_json::from_str(&text).map_err(|e| err(&path, e.to_string()))?;
+    let text = crate::fsutil::read_text(&path)?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| Error::dataset(&path, e.to_string()))?;
     let get_str = |k: &str| v.get(k).and_then(Value::as_str);
     let version = match get_str("codebase_version") {
         Some("v2.1") => Version::V21,
         Some("v3.0") => Version::V30,
         other => {
-            return Err(err(
+            return Err(Error::dataset(
                 &path,
                 format!("codebase_version {other:?} is not supported (v2.1 and v3.0 are)"),
             ))
         }
     };
-    let missing = |k: &str| err(&path, format!("missing or malformed {k:?}"));
+    let missing = |k: &str| Error::dataset(&path, format!("missing or malformed {k:?}"));
     Ok(Info {
         version,
         fps: v
@@ -136,10 +129,9 @@ fn read_info(src: &Path) -> Result<Info> {
         video_path: get_str("video_path").map(str::to_string),
         chunks_size: match v.get("chunks_size") {
             None => 1000,
-            Some(c) => c
-                .as_u64()
-                .filter(|&c| c > 0)
-                .ok_or_else(|| err(&path, format!("chunks_size {c} must be a positive integer")))?,
+            Some(c) => c.as_u64().filter(|&c| c > 0).ok_or_else(|| {
+                Error::dataset(&path, format!("chunks_size {c} must be a positive integer"))
+            })?,
         },
     })
 }
@@ -149,7 +141,7 @@ const MAX_TEMPLATE_WIDTH: usize = 255;
 /// Fills a Python format template such as `chunk-{chunk_index:03d}/{video_key}`.
 fn fill_template(src: &Path, template: &str, vars: &[(&str, String)]) -> Result<String> {
     // A template comes from info.json: its errors name that file.
-    let bad = |msg: String| err(src.join("meta/info.json"), msg);
+    let bad = |msg: String| Error::dataset(src.join("meta/info.json"), msg);
     let mut out = String::new();
     let mut rest = template;
     while let Some(open) = rest.find('{') {
@@ -183,119 +175,6 @@ fn fill_template(src: &Path, template: &str, vars: &[(&str, String)]) -> Result<
     Ok(out)
 }
 
-/// Rows of a parquet file restricted to `columns` (absent ones are an error naming them).
-/// The parquet crate (57.3) panics on some malformed files, in the footer reader and in page
-/// decoding (found by fuzz/fuzz_targets/lerobot_import.rs): those panics are errors naming
-/// the file, here and on every row.
-fn parquet_rows(path: &Path, columns: &[&str]) -> Result<ParquetRows> {
-    let perr = |e: parquet::errors::ParquetError| err(path, e.to_string());
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let reader = crate::error::catch_panic(|| SerializedFileReader::new(file))
-        .map_err(|why| {
-            err(
-                path,
-                format!("malformed parquet file (parquet reader: {why})"),
-            )
-        })?
-        .map_err(perr)?;
-    let schema = reader.metadata().file_metadata().schema();
-    let fields: Vec<_> = schema
-        .get_fields()
-        .iter()
-        .filter(|f| columns.contains(&f.name()))
-        .cloned()
-        .collect();
-    if fields.len() != columns.len() {
-        let have: Vec<&str> = schema.get_fields().iter().map(|f| f.name()).collect();
-        let missing: Vec<&&str> = columns.iter().filter(|c| !have.contains(c)).collect();
-        return Err(err(
-            path,
-            format!("missing column(s) {missing:?}; the file has {have:?}"),
-        ));
-    }
-    let proj = Type::group_type_builder(schema.name())
-        .with_fields(fields)
-        .build()
-        .map_err(perr)?;
-    let rows = RowIter::from_file_into(Box::new(reader))
-        .project(Some(proj))
-        .map_err(perr)?;
-    Ok(ParquetRows {
-        rows,
-        path: path.to_path_buf(),
-        failed: false,
-    })
-}
-
-/// A parquet file's rows, each decoded with its panics turned into an error naming the file;
-/// after the first error it ends (the decoder's state is not to be trusted then).
-struct ParquetRows {
-    rows: RowIter<'static>,
-    path: PathBuf,
-    failed: bool,
-}
-
-impl Iterator for ParquetRows {
-    type Item = Result<Row>;
-
-    fn next(&mut self) -> Option<Result<Row>> {
-        if self.failed {
-            return None;
-        }
-        let next = crate::error::catch_panic(|| self.rows.next()).unwrap_or_else(|why| {
-            Some(Err(parquet::errors::ParquetError::General(format!(
-                "malformed parquet data (parquet reader: {why})"
-            ))))
-        })?;
-        let row = next.map_err(|e| err(&self.path, e.to_string()));
-        self.failed = row.is_err();
-        Some(row)
-    }
-}
-
-fn field<'a>(row: &'a Row, name: &str) -> Option<&'a Field> {
-    row.get_column_iter()
-        .find(|(n, _)| n.as_str() == name)
-        .map(|(_, f)| f)
-}
-
-/// A numeric parquet value as f64, whatever its physical type (the fuzz target reads the
-/// source rows with it too).
-pub fn as_f64(f: &Field) -> Option<f64> {
-    Some(match f {
-        Field::Float(x) => *x as f64,
-        Field::Double(x) => *x,
-        Field::Float16(x) => f32::from(*x) as f64,
-        Field::Byte(x) => *x as f64,
-        Field::Short(x) => *x as f64,
-        Field::Int(x) => *x as f64,
-        Field::Long(x) => *x as f64,
-        Field::UByte(x) => *x as f64,
-        Field::UShort(x) => *x as f64,
-        Field::UInt(x) => *x as f64,
-        Field::ULong(x) => *x as f64,
-        _ => return None,
-    })
-}
-
-fn as_u64(f: &Field) -> Option<u64> {
-    match f {
-        Field::Long(x) => u64::try_from(*x).ok(),
-        Field::Int(x) => u64::try_from(*x).ok(),
-        Field::ULong(x) => Some(*x),
-        Field::UInt(x) => Some(*x as u64),
-        _ => None,
-    }
-}
-
-/// A numeric feature as a vector (shape [1] features are stored as scalars).
-fn as_vec(f: &Field) -> Option<Vec<f64>> {
-    match f {
-        Field::ListInternal(l) => l.elements().iter().map(as_f64).collect(),
-        other => as_f64(other).map(|x| vec![x]),
-    }
-}
-
 /// Where a camera feature's pixels are.
 #[derive(Debug, Clone)]
 enum Visual {
@@ -322,14 +201,14 @@ fn pick_visual(info: &Info, wanted: Option<&str>, at: &Path) -> Result<(Visual, 
         None => visual_keys
             .first()
             .map(|k| k.to_string())
-            .ok_or_else(|| err(at, "no image or video feature in meta/info.json"))?,
+            .ok_or_else(|| Error::dataset(at, "no image or video feature in meta/info.json"))?,
     };
     let f = info
         .features
         .get(&key)
         .filter(|f| is_visual(f))
         .ok_or_else(|| {
-            err(
+            Error::dataset(
                 at,
                 format!(
                     "image feature {key:?} does not exist; image/video features: {visual_keys:?}"
@@ -343,7 +222,7 @@ fn pick_visual(info: &Info, wanted: Option<&str>, at: &Path) -> Result<(Visual, 
         .map(|a| a.iter().filter_map(Value::as_u64).collect())
         .unwrap_or_default();
     let [height, width, _] = shape[..] else {
-        return Err(err(
+        return Err(Error::dataset(
             at,
             format!("feature {key:?}: shape {shape:?} is not [h, w, c]"),
         ));
@@ -374,7 +253,7 @@ fn check_action_key(info: &Info, opts: &ImportOptions, at: &Path) -> Result<()> 
         .get(&opts.action_key)
         .filter(|f| numeric(f))
         .ok_or_else(|| {
-            err(
+            Error::dataset(
                 at,
                 format!(
                     "action key {:?} does not exist or is not numeric; numeric features: \
@@ -394,7 +273,7 @@ fn check_action_key(info: &Info, opts: &ImportOptions, at: &Path) -> Result<()> 
         ("angular", opts.angular_index),
     ] {
         if i >= len {
-            return Err(err(
+            return Err(Error::dataset(
                 at,
                 format!(
                     "--{what}-index {i} is out of range: {:?} has {len} value(s)",
@@ -404,13 +283,6 @@ fn check_action_key(info: &Info, opts: &ImportOptions, at: &Path) -> Result<()> 
         }
     }
     Ok(())
-}
-
-/// Where an episode's frames are in a video file.
-#[derive(Debug, Clone)]
-struct VideoSpan {
-    file: PathBuf,
-    from_timestamp: f64,
 }
 
 /// The data files in episode order, and per episode its video span (video features only).
@@ -423,7 +295,7 @@ fn locate(
     let mut videos = HashMap::new();
     let video_template = || {
         info.video_path.as_deref().ok_or_else(|| {
-            err(
+            Error::dataset(
                 src.join("meta/info.json"),
                 "video feature but no video_path",
             )
@@ -437,7 +309,9 @@ fn locate(
                 eps.push(
                     v.get("episode_index")
                         .and_then(Value::as_u64)
-                        .ok_or_else(|| err(&path, format!("line {}: no episode_index", i + 1)))?,
+                        .ok_or_else(|| {
+                            Error::dataset(&path, format!("line {}: no episode_index", i + 1))
+                        })?,
                 );
             }
             eps.sort_unstable();
@@ -474,7 +348,7 @@ fn locate(
                 );
             }
             if metas.is_empty() {
-                return Err(err(&dir, "no episode metadata parquet files"));
+                return Err(Error::dataset(&dir, "no episode metadata parquet files"));
             }
             let vcols = video_key.map(|k| {
                 [
@@ -494,7 +368,7 @@ fn locate(
                     let get = |c: &str| {
                         field(&row, c)
                             .and_then(as_u64)
-                            .ok_or_else(|| err(&meta, format!("{c}: not an index")))
+                            .ok_or_else(|| Error::dataset(&meta, format!("{c}: not an index")))
                     };
                     let ep = get("episode_index")?;
                     let vars = [
@@ -511,9 +385,9 @@ fn locate(
                             ];
                             Some(VideoSpan {
                                 file: src.join(fill_template(src, video_template()?, &vars)?),
-                                from_timestamp: field(&row, &v[2])
-                                    .and_then(as_f64)
-                                    .ok_or_else(|| err(&meta, format!("{}: not a number", v[2])))?,
+                                from_timestamp: field(&row, &v[2]).and_then(as_f64).ok_or_else(
+                                    || Error::dataset(&meta, format!("{}: not a number", v[2])),
+                                )?,
                             })
                         }
                         _ => None,
@@ -555,7 +429,7 @@ fn read_tasks(src: &Path, version: Version) -> Result<HashMap<u64, String>> {
                 ) {
                     (Some(k), Some(t)) => tasks.insert(k, t.to_string()),
                     _ => {
-                        return Err(err(
+                        return Err(Error::dataset(
                             &path,
                             format!("line {}: needs task_index and task", i + 1),
                         ))
@@ -573,7 +447,7 @@ fn read_tasks(src: &Path, version: Version) -> Result<HashMap<u64, String>> {
                 ) {
                     (Some(k), Some(Field::Str(t))) => tasks.insert(k, t.clone()),
                     _ => {
-                        return Err(err(
+                        return Err(Error::dataset(
                             &path,
                             "rows need an integer task_index and a string task",
                         ))
@@ -583,37 +457,6 @@ fn read_tasks(src: &Path, version: Version) -> Result<HashMap<u64, String>> {
         }
     }
     Ok(tasks)
-}
-
-fn ffmpeg_missing(ffmpeg: &Path, key: &str) -> Error {
-    Error::Invalid(format!(
-        "feature {key:?} is stored as video; decoding it needs ffmpeg, which was not found \
-         ({:?}). Install ffmpeg or set {FFMPEG_ENV} to its path.",
-        ffmpeg
-    ))
-}
-
-fn ensure_ffmpeg(ffmpeg: &Path, key: &str) -> Result<()> {
-    match Command::new(ffmpeg)
-        .arg("-version")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-    {
-        Ok(s) if s.success() => Ok(()),
-        _ => Err(ffmpeg_missing(ffmpeg, key)),
-    }
-}
-
-/// One parquet row, reduced to what the import needs.
-struct SourceRow {
-    episode: u64,
-    step: u64,
-    timestamp: f64,
-    task: u64,
-    values: [f32; DIMS],
-    done: Option<bool>,
-    image: Option<Field>,
 }
 
 /// Imports `src` (a LeRobot dataset folder) into a new litevla dataset at `out`.
@@ -645,7 +488,7 @@ pub fn import_lerobot(
     let pick = |v: &[f64], file: &Path, row: usize, episode: Option<u64>| -> Result<[f32; 2]> {
         match (v.get(opts.linear_index), v.get(opts.angular_index)) {
             (Some(&l), Some(&a)) => Ok([l as f32, a as f32]),
-            _ => Err(err(
+            _ => Err(Error::dataset(
                 file,
                 format!(
                     "row {row}{}: {:?} has {} value(s), but --linear-index {} and \
@@ -673,7 +516,7 @@ pub fn import_lerobot(
                     let v = field(&row, &opts.action_key)
                         .and_then(as_vec)
                         .ok_or_else(|| {
-                            err(file, format!("{:?} is not numeric", opts.action_key))
+                            Error::dataset(file, format!("{:?} is not numeric", opts.action_key))
                         })?;
                     let episode = field(&row, "episode_index").and_then(as_u64);
                     for (p, x) in peak.iter_mut().zip(pick(&v, file, i, episode)?) {
@@ -726,9 +569,9 @@ pub fn import_lerobot(
     let mut pending: Vec<SourceRow> = Vec::new();
     let emit = |rows: &mut Vec<SourceRow>, writer: &mut DatasetWriter| -> Result<()> {
         if let (Some(first), Some(key)) = (rows.first(), video_key) {
-            let span = videos
-                .get(&first.episode)
-                .ok_or_else(|| err(src, format!("episode {} has no video entry", first.episode)))?;
+            let span = videos.get(&first.episode).ok_or_else(|| {
+                Error::dataset(src, format!("episode {} has no video entry", first.episode))
+            })?;
             let mut frames = VideoFrames::open(&opts.ffmpeg, key, span, rows, info.fps, camera)?;
             for r in rows.iter() {
                 let img = frames.next_frame(r.episode)?;
@@ -743,7 +586,8 @@ pub fn import_lerobot(
     for file in &files {
         for (i, row) in parquet_rows(file, &cols)?.enumerate() {
             let row = row?;
-            let at_row = |what: &str| err(file, format!("row {i} without a valid {what}"));
+            let at_row =
+                |what: &str| Error::dataset(file, format!("row {i} without a valid {what}"));
             let values = field(&row, &opts.action_key)
                 .and_then(as_vec)
                 .ok_or_else(|| at_row(&opts.action_key))?;
@@ -825,7 +669,7 @@ fn decode_embedded(
 ) -> Result<RgbImage> {
     let what = format!("{key} of episode {episode} frame {step}");
     let Some(Field::Group(g)) = f else {
-        return Err(err(
+        return Err(Error::dataset(
             file,
             format!("{what}: not an image struct {{bytes, path}}"),
         ));
@@ -836,134 +680,16 @@ fn decode_embedded(
             let p = src.join(p);
             std::fs::read(&p).map_err(|e| Error::io(&p, e))?
         }
-        _ => return Err(err(file, format!("{what}: neither bytes nor path"))),
+        _ => {
+            return Err(Error::dataset(
+                file,
+                format!("{what}: neither bytes nor path"),
+            ))
+        }
     };
-    let img = image::load_from_memory(&bytes).map_err(|e| err(file, format!("{what}: {e}")))?;
+    let img = image::load_from_memory(&bytes)
+        .map_err(|e| Error::dataset(file, format!("{what}: {e}")))?;
     Ok(img.into_rgb8())
-}
-
-/// Frames of one episode, streamed from ffmpeg as raw RGB (one frame in memory at a time).
-struct VideoFrames {
-    child: std::process::Child,
-    stdout: std::process::ChildStdout,
-    file: PathBuf,
-    camera: Camera,
-    got: usize,
-    want: usize,
-}
-
-impl VideoFrames {
-    fn open(
-        ffmpeg: &Path,
-        key: &str,
-        span: &VideoSpan,
-        rows: &[SourceRow],
-        fps: f64,
-        camera: Camera,
-    ) -> Result<Self> {
-        // Rows must be consecutive frames: then frame k of the decoded run belongs to row k.
-        let t0 = rows[0].timestamp;
-        if let Some((k, r)) = rows
-            .iter()
-            .enumerate()
-            .find(|(k, r)| (r.timestamp - t0 - *k as f64 / fps).abs() > 0.25 / fps)
-        {
-            return Err(err(
-                &span.file,
-                format!(
-                    "episode {}: frame {} has timestamp {} but {} was due (only consecutive \
-                     frames are supported)",
-                    r.episode,
-                    r.step,
-                    r.timestamp,
-                    t0 + k as f64 / fps
-                ),
-            ));
-        }
-        // Seek half a frame early so rounding in the container's timestamps cannot skip one.
-        let start = (span.from_timestamp + t0 - 0.5 / fps).max(0.0);
-        let mut child = Command::new(ffmpeg)
-            .args([
-                "-v",
-                "error",
-                "-nostdin",
-                "-ss",
-                &format!("{start:.6}"),
-                "-i",
-            ])
-            .arg(&span.file)
-            .args(["-an", "-frames:v", &rows.len().to_string()])
-            .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|e| match e.kind() {
-                std::io::ErrorKind::NotFound => ffmpeg_missing(ffmpeg, key),
-                _ => Error::io(ffmpeg, e),
-            })?;
-        let stdout = child.stdout.take().expect("piped");
-        Ok(VideoFrames {
-            child,
-            stdout,
-            file: span.file.clone(),
-            camera,
-            got: 0,
-            want: rows.len(),
-        })
-    }
-
-    fn stderr(&mut self) -> String {
-        let mut s = String::new();
-        if let Some(mut e) = self.child.stderr.take() {
-            let _ = e.read_to_string(&mut s);
-        }
-        s.trim().to_string()
-    }
-
-    fn next_frame(&mut self, episode: u64) -> Result<RgbImage> {
-        let (w, h) = (self.camera.width, self.camera.height);
-        let mut buf = vec![0u8; (w * h * 3) as usize];
-        if let Err(e) = self.stdout.read_exact(&mut buf) {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-            let msg = self.stderr();
-            return Err(err(
-                &self.file,
-                format!(
-                    "episode {episode}: ffmpeg gave {} of {} frames of {w}x{h} ({e}){}",
-                    self.got,
-                    self.want,
-                    if msg.is_empty() {
-                        String::new()
-                    } else {
-                        format!(": {msg}")
-                    }
-                ),
-            ));
-        }
-        self.got += 1;
-        Ok(RgbImage::from_raw(w, h, buf).expect("buffer sized for the frame"))
-    }
-
-    fn finish(mut self) -> Result<()> {
-        // Anything beyond the frames asked for would mean the size guess was wrong.
-        let mut extra = Vec::new();
-        let _ = self.stdout.read_to_end(&mut extra);
-        let status = self.child.wait().map_err(|e| Error::io(&self.file, e))?;
-        if !status.success() || !extra.is_empty() {
-            let msg = self.stderr();
-            return Err(err(
-                &self.file,
-                format!(
-                    "ffmpeg failed ({status}, {} stray bytes; is the video {}x{}?): {msg}",
-                    extra.len(),
-                    self.camera.width,
-                    self.camera.height
-                ),
-            ));
-        }
-        Ok(())
-    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,6 @@ use super::manifest::Manifest;
 use super::problem::ProblemKind;
 use super::record::{decode_rgb, parse_line, Row, SequenceTracker};
 use super::split::{Split, Splits};
-use super::stats::ActionStats;
 use super::{FRAMES_FILE, MANIFEST_FILE, SPLITS_FILE};
 use crate::action::{Interval, DIMS};
 use crate::{Error, Result};
@@ -22,22 +21,22 @@ pub struct Dataset {
     splits: Splits,
 }
 
-pub(crate) fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
-}
-
 impl Dataset {
     pub fn open(dir: impl AsRef<Path>) -> Result<Self> {
         let root = dir.as_ref().to_path_buf();
         let mpath = root.join(MANIFEST_FILE);
-        let manifest = Manifest::from_json(&read_text(&mpath)?).map_err(|msg| Error::Dataset {
-            location: mpath.display().to_string(),
-            msg,
+        let manifest = Manifest::from_json(&crate::fsutil::read_text(&mpath)?).map_err(|msg| {
+            Error::Dataset {
+                location: mpath.display().to_string(),
+                msg,
+            }
         })?;
         let spath = root.join(SPLITS_FILE);
-        let splits = Splits::from_json(&read_text(&spath)?).map_err(|msg| Error::Dataset {
-            location: spath.display().to_string(),
-            msg,
+        let splits = Splits::from_json(&crate::fsutil::read_text(&spath)?).map_err(|msg| {
+            Error::Dataset {
+                location: spath.display().to_string(),
+                msg,
+            }
         })?;
         Ok(Dataset {
             root,
@@ -90,18 +89,6 @@ impl Dataset {
             location: format!("{}:{}", self.root.join(FRAMES_FILE).display(), row.line),
             msg: kind.to_string(),
         })
-    }
-
-    /// The saved action statistics, refused when `frames.jsonl` changed since they were made.
-    pub fn stats(&self) -> Result<ActionStats> {
-        let s = ActionStats::load(&self.root)?;
-        if s.frames_sha256 != super::stats::frames_digest(&self.root)? {
-            return Err(Error::Dataset {
-                location: self.root.join(super::STATS_FILE).display().to_string(),
-                msg: ProblemKind::StaleStats.to_string(),
-            });
-        }
-        Ok(s)
     }
 
     /// The velocity limits the manifest declares.

@@ -1,19 +1,18 @@
 //! Per-dimension action statistics (`stats.json`), the source of the bins codec's q01/q99
-//! ranges, and a histogram per dimension for people (`stats_<dimension>.svg` / `.png`).
+//! ranges.
 
-use super::reader::{read_text, Dataset};
+use super::problem::ProblemKind;
+use super::reader::Dataset;
 use super::split::Split;
 use super::{FRAMES_FILE, STATS_FILE};
 use crate::action::{Action, Interval, DIMS};
+use crate::fsutil::read_text;
+use crate::stats::linear_quantile;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
-use std::io::Read;
 use std::path::Path;
 
 pub const STATS_VERSION: u32 = 1;
-/// The histograms written beside `stats.json`: `stats_<dimension>.svg` and `.png`.
-pub const STATS_PLOT_PREFIX: &str = "stats_";
 const HIST_BINS: usize = 40;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -58,27 +57,7 @@ pub fn median_action(actions: &[Action]) -> [f32; DIMS] {
 
 /// sha256 of a dataset's `frames.jsonl`, hex.
 pub fn frames_digest(root: &Path) -> Result<String> {
-    let path = root.join(FRAMES_FILE);
-    let mut f = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 16];
-    loop {
-        let n = f.read(&mut buf).map_err(|e| Error::io(&path, e))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(format!("{:x}", h.finalize()))
-}
-
-/// Quantile `q` of sorted `xs` with linear interpolation (numpy's default method).
-pub fn quantile(sorted: &[f32], q: f64) -> f32 {
-    let h = (sorted.len() - 1) as f64 * q;
-    let lo = h.floor() as usize;
-    let hi = (lo + 1).min(sorted.len() - 1);
-    let (a, b) = (sorted[lo] as f64, sorted[hi] as f64);
-    (a + (h - lo as f64) * (b - a)) as f32
+    Ok(crate::artifact::FileDigest::of(&root.join(FRAMES_FILE))?.sha256)
 }
 
 fn dim_stats(d: usize, mut xs: Vec<f32>) -> DimStats {
@@ -104,8 +83,8 @@ fn dim_stats(d: usize, mut xs: Vec<f32>) -> DimStats {
         max,
         mean: mean as f32,
         std: var.sqrt() as f32,
-        q01: quantile(&xs, 0.01),
-        q99: quantile(&xs, 0.99),
+        q01: linear_quantile(&xs, 0.01),
+        q99: linear_quantile(&xs, 0.99),
         histogram,
     }
 }
@@ -144,15 +123,23 @@ impl ActionStats {
         std::array::from_fn(|d| Interval::new(self.dims[d].q01, self.dims[d].q99))
     }
 
-    /// Writes `stats.json` and each dimension's histogram (SVG + PNG) into `root`, each
-    /// atomically.
+    /// Writes `stats.json` into `root` atomically (the histograms people read are
+    /// `report::write_action_histograms`).
     pub fn save(&self, root: &Path) -> Result<()> {
         let json = serde_json::to_string_pretty(self).expect("stats serialize");
-        crate::fsutil::write_atomic(&root.join(STATS_FILE), json.as_bytes())?;
-        for (stem, svg) in self.charts()? {
-            crate::report::write_chart(&root.join(format!("{stem}.svg")), &svg)?;
+        crate::fsutil::write_atomic(&root.join(STATS_FILE), json.as_bytes())
+    }
+
+    /// The saved statistics of `ds`, refused when `frames.jsonl` changed since they were made.
+    pub fn load_current(ds: &Dataset) -> Result<Self> {
+        let s = Self::load(ds.root())?;
+        if s.frames_sha256 != frames_digest(ds.root())? {
+            return Err(Error::Dataset {
+                location: ds.root().join(STATS_FILE).display().to_string(),
+                msg: ProblemKind::StaleStats.to_string(),
+            });
         }
-        Ok(())
+        Ok(s)
     }
 
     pub fn load(root: &Path) -> Result<Self> {
@@ -175,46 +162,11 @@ impl ActionStats {
         }
         Ok(s)
     }
-
-    /// One histogram per dimension with q01 and q99 marked: (file stem, SVG).
-    pub fn charts(&self) -> Result<Vec<(String, String)>> {
-        self.dims
-            .iter()
-            .map(|d| {
-                let width = ((d.max - d.min) as f64 / d.histogram.len().max(1) as f64).max(1e-9);
-                let svg = crate::report::chart::histogram(&crate::report::Histogram {
-                    title: format!(
-                        "{} ({}), {} frames: mean {:.3}, std {:.3}",
-                        d.name, d.unit, self.frames, d.mean, d.std
-                    ),
-                    x: crate::report::Axis::new(format!("{} ({})", d.name, d.unit)),
-                    lo: d.min as f64,
-                    width,
-                    series: vec![("frames".into(), d.histogram.clone())],
-                    marks: vec![
-                        (format!("q01 {:.3}", d.q01), d.q01 as f64),
-                        (format!("q99 {:.3}", d.q99), d.q99 as f64),
-                    ],
-                })?;
-                Ok((format!("{STATS_PLOT_PREFIX}{}", d.name), svg))
-            })
-            .collect()
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn quantile_matches_numpy_linear() {
-        // numpy.quantile([1, 2, 3, 4], [0.01, 0.5, 0.99]) = [1.03, 2.5, 3.97]
-        let xs = [1.0, 2.0, 3.0, 4.0];
-        assert!((quantile(&xs, 0.01) - 1.03).abs() < 1e-6);
-        assert!((quantile(&xs, 0.5) - 2.5).abs() < 1e-6);
-        assert!((quantile(&xs, 0.99) - 3.97).abs() < 1e-6);
-        assert_eq!(quantile(&[5.0], 0.99), 5.0);
-    }
 
     #[test]
     fn histogram_counts_everything() {

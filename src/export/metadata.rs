@@ -32,7 +32,7 @@ fn s(v: &str) -> Value {
 }
 
 fn read_json(path: &Path) -> Result<Json> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::fsutil::read_text(path)?;
     serde_json::from_str(&text).map_err(|e| Error::Config {
         path: path.display().to_string(),
         msg: e.to_string(),
@@ -298,8 +298,8 @@ pub fn mmproj(cfg: &Idefics3Config, dir: &Path, name: &str, file_type: u32) -> R
 pub fn contract(c: &ActionContract) -> Meta {
     let strs = |v: &[String]| Value::Array(v.iter().map(|x| s(x)).collect());
     let codec = match &c.codec {
-        crate::action::contract::CodecSpec::Bins(_) => "bins",
-        crate::action::contract::CodecSpec::Text(_) => "text",
+        crate::action::CodecSpec::Bins(_) => "bins",
+        crate::action::CodecSpec::Text(_) => "text",
     };
     vec![
         (crate::artifact::CONTRACT_KEY.into(), s(&c.to_json())),

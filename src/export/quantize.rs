@@ -68,7 +68,7 @@ impl TensorOverride {
 /// A `--tensor-type-file`: one `PATTERN=TYPE` per line, in order (the first pattern that
 /// matches a tensor wins); blank lines and `#` comments are skipped.
 pub fn read_overrides(path: &Path) -> Result<Vec<TensorOverride>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::fsutil::read_text(path)?;
     text.lines()
         .enumerate()
         .map(|(i, l)| (i, l.trim()))

@@ -239,7 +239,7 @@ impl Idefics3Config {
     }
 
     pub fn from_file(path: &std::path::Path) -> crate::Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
+        let text = crate::fsutil::read_text(path)?;
         Self::from_json_str(&text, &path.display().to_string())
     }
 

@@ -112,7 +112,7 @@ fn from_folder(source: &str, dir: &Path) -> Result<CheckpointFiles> {
 
 /// Shard file names listed in a `model.safetensors.index.json`, sorted and deduplicated.
 fn shards(index: &Path) -> Result<Vec<String>> {
-    let text = std::fs::read_to_string(index).map_err(|e| Error::io(index, e))?;
+    let text = crate::fsutil::read_text(index)?;
     let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
         path: index.display().to_string(),
         msg: e.to_string(),

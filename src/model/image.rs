@@ -119,7 +119,7 @@ impl PreprocessorConfig {
     }
 
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::fsutil::read_text(path)?;
         Self::from_json_str(&text, &path.display().to_string())
     }
 

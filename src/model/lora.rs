@@ -4,12 +4,12 @@
 //! `adapter_config.json` + `adapter_model.safetensors` with names
 //! `base_model.model.<module>.lora_A.weight`, so PEFT loads what litevla writes and back.
 
+use super::linear::{Dropout, LoraLayer};
 use super::smolvlm::SmolVlm;
 use crate::{Error, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -128,63 +128,6 @@ fn bias_none() -> String {
     "none".into()
 }
 
-/// Dropout on the adapter input. Active only while the adapter is in training mode; the mask
-/// comes from the adapter's own seeded stream (candle's CPU RNG cannot be seeded).
-struct Dropout {
-    p: f32,
-    rng: Mutex<Option<ChaCha8Rng>>,
-}
-
-impl Dropout {
-    fn apply(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        if self.p <= 0.0 {
-            return Ok(x.clone());
-        }
-        let mut guard = self.rng.lock().expect("dropout rng poisoned");
-        let Some(rng) = guard.as_mut() else {
-            return Ok(x.clone());
-        };
-        let mask = Tensor::from_vec(self.mask(rng, x.elem_count()), x.shape(), x.device())?;
-        x * mask.to_dtype(x.dtype())?
-    }
-
-    /// The next `n` mask entries of `rng`'s stream, drawn in parallel: each chunk's copy of the
-    /// stream starts at its own word (one `u32` per `f32` draw), so the mask is the one a
-    /// single sequential pass draws, on any thread count, and `rng` ends where that pass would.
-    fn mask(&self, rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-        const CHUNK: usize = 1 << 15;
-        let (p, keep) = (self.p, 1.0 / (1.0 - self.p));
-        let (start, base) = (rng.get_word_pos(), rng.clone());
-        let mut mask = vec![0f32; n];
-        mask.par_chunks_mut(CHUNK).enumerate().for_each(|(c, m)| {
-            let mut r = base.clone();
-            r.set_word_pos(start + (c * CHUNK) as u128);
-            for v in m {
-                *v = if r.random::<f32>() < p { 0.0 } else { keep };
-            }
-        });
-        rng.set_word_pos(start + n as u128);
-        mask
-    }
-}
-
-/// The adapter of one projection, attached to its `LinearW`.
-pub(crate) struct LoraLayer {
-    a: Var,
-    b: Var,
-    scale: f64,
-    dropout: Arc<Dropout>,
-}
-
-impl LoraLayer {
-    /// The adapted projection `x @ w.T (+ b) + (alpha/r) B(A(dropout(x)))`, for `x` of any
-    /// rank >= 2.
-    pub fn apply(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> candle_core::Result<Tensor> {
-        let h = super::ops::linear(&self.dropout.apply(x)?, self.a.as_tensor(), None)?;
-        super::ops::lora_linear(x, w, b, &h, self.b.as_tensor(), self.scale)
-    }
-}
-
 /// One adapted projection: its HF module name and trainable factors.
 pub struct LoraParam {
     pub module: String,
@@ -221,7 +164,7 @@ impl LoraAdapter {
     /// Loads a PEFT adapter folder and attaches it to `model`.
     pub fn load(model: &mut SmolVlm, dir: &Path) -> Result<Self> {
         let cfg_path = dir.join(CONFIG_FILE);
-        let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
+        let text = crate::fsutil::read_text(&cfg_path)?;
         let bad = |msg: String| Error::Config {
             path: cfg_path.display().to_string(),
             msg,

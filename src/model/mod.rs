@@ -5,6 +5,7 @@ pub mod fused;
 pub mod generate;
 pub mod hub;
 pub mod image;
+mod linear;
 pub mod lora;
 pub mod merge;
 pub mod ops;
@@ -105,7 +106,7 @@ impl LoadedModel {
     pub fn eos_ids(&self) -> crate::Result<Vec<u32>> {
         let mut ids = vec![self.processor.end_of_utterance()];
         if let Some(path) = &self.files.generation {
-            let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
+            let text = crate::fsutil::read_text(path)?;
             let v: serde_json::Value =
                 serde_json::from_str(&text).map_err(|e| crate::Error::Config {
                     path: path.display().to_string(),

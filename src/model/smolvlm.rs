@@ -3,9 +3,10 @@
 use super::config::Idefics3Config;
 use super::hub::CheckpointFiles;
 use super::image::PixelValues;
+use super::linear::LinearW;
 use super::ops::Mode;
 use super::text::{KvCache, TextModel};
-use super::vision::{Connector, LinearW, VisionTower};
+use super::vision::{Connector, VisionTower};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 

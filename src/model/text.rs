@@ -1,8 +1,8 @@
 //! The Llama text model (`model.text_model.*`) with an untied or tied `lm_head`.
 
 use super::config::TextConfig;
+use super::linear::LinearW;
 use super::ops::{self, Mode};
-use super::vision::LinearW;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::VarBuilder;
 

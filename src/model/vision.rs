@@ -1,35 +1,10 @@
 //! SigLIP vision tower as Idefics3 uses it (`model.vision_model.*`).
 
 use super::config::VisionConfig;
-use super::lora::LoraLayer;
+use super::linear::LinearW;
 use super::ops::{self, Mode};
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
-
-pub(crate) struct LinearW {
-    pub w: Tensor,
-    pub b: Option<Tensor>,
-    /// A LoRA adapter added to the frozen projection (see [`super::lora`]).
-    pub lora: Option<LoraLayer>,
-}
-
-impl LinearW {
-    pub fn load(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
-        let w = vb.get((out_dim, in_dim), "weight")?;
-        let b = if bias {
-            Some(vb.get(out_dim, "bias")?)
-        } else {
-            None
-        };
-        Ok(Self { w, b, lora: None })
-    }
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match &self.lora {
-            Some(l) => l.apply(x, &self.w, self.b.as_ref()),
-            None => ops::linear(x, &self.w, self.b.as_ref()),
-        }
-    }
-}
 
 struct LayerNorm {
     w: Tensor,

@@ -72,16 +72,13 @@ fn write_new(path: &Path, bytes: &[u8], mode: u32) -> Result<()> {
         .map_err(|e| Error::io(path, e))
 }
 
-fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
-}
-
 pub fn load_signing_key(path: &Path) -> Result<SigningKey> {
-    SigningKey::from_pkcs8_pem(&read_text(path)?).map_err(|e| bad_key(path, "private (PKCS#8)", e))
+    SigningKey::from_pkcs8_pem(&crate::fsutil::read_text(path)?)
+        .map_err(|e| bad_key(path, "private (PKCS#8)", e))
 }
 
 pub fn load_verifying_key(path: &Path) -> Result<VerifyingKey> {
-    parse_verifying_key(&read_text(path)?, path)
+    parse_verifying_key(&crate::fsutil::read_text(path)?, path)
 }
 
 /// A public key from the PEM text of the file at `origin` (named in the error).

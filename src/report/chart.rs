@@ -1,3 +1,4 @@
+// Long file: the chart kinds (line, histogram, bars, heat map) share one legend panel, span and tick code; a quarter of it is their SVG tests.
 //! Charts for reports, drawn with plotters as SVG (text stays text, laid out by the browser or
 //! by resvg for the PNG twin). Every chart keeps its legend in a panel beside the plot, so a
 //! legend never covers a series, and labels its ticks from the axis' own span (integers for

@@ -3,9 +3,11 @@
 
 pub mod arrows;
 pub mod chart;
+pub mod dataset;
 pub mod page;
 pub mod png;
 
 pub use chart::{Axis, Bars, Histogram, LineChart, Marker, Series};
+pub use dataset::write_action_histograms;
 pub use page::{Card, Page, Tone};
 pub use png::write_chart;

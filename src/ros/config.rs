@@ -156,7 +156,7 @@ fn merge(into: &mut Map<String, Value>, from: Value, origin: &str) -> Result<()>
 /// `<node_name or /**>: {ros__parameters: {...}}`, or a flat map.
 fn load_file(path: &Path) -> Result<Value> {
     let origin = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::fsutil::read_text(path)?;
     let value: Value = if path.extension().is_some_and(|e| e == "toml") {
         toml::from_str(&text).map_err(|e| invalid(&origin, e.to_string()))?
     } else {

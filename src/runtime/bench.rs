@@ -3,6 +3,8 @@
 //! measured in the same run.
 
 use crate::policy::{Policy, Timings};
+use crate::stats::{median, nearest_rank};
+use crate::subprocess::{run_json, run_logged};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use serde::Serialize;
@@ -36,12 +38,6 @@ pub struct Summary {
     pub p99_ms: f64,
 }
 
-/// Nearest-rank percentile of sorted values.
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
-}
-
 impl Summary {
     /// Population std (the spread of these runs, not an estimate of another sample's).
     pub fn of(ms: &[f64]) -> Result<Self> {
@@ -60,24 +56,15 @@ impl Summary {
             min_ms: s[0],
             max_ms: s[s.len() - 1],
             hz: 1000.0 / mean,
-            p50_ms: percentile(&s, 50.0),
-            p95_ms: percentile(&s, 95.0),
-            p99_ms: percentile(&s, 99.0),
+            p50_ms: nearest_rank(&s, 0.50),
+            p95_ms: nearest_rank(&s, 0.95),
+            p99_ms: nearest_rank(&s, 0.99),
         })
     }
 }
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
-    }
 }
 
 /// Median milliseconds per stage.
@@ -93,8 +80,9 @@ pub struct StageMedians {
 
 impl StageMedians {
     fn of(samples: &[Sample]) -> Self {
-        let m =
-            |f: &dyn Fn(&Sample) -> Duration| median(samples.iter().map(|s| ms(f(s))).collect());
+        let m = |f: &dyn Fn(&Sample) -> Duration| {
+            median(&samples.iter().map(|s| ms(f(s))).collect::<Vec<_>>())
+        };
         Self {
             image_load_ms: m(&|s| s.image_load),
             preprocess_ms: m(&|s| s.timings.preprocess),
@@ -138,14 +126,14 @@ pub struct PeerStages {
 impl PeerStages {
     /// Field-wise medians of `runs` (None when there are none).
     pub fn median_of(runs: &[PeerStages]) -> Option<Self> {
-        let m = |f: fn(&PeerStages) -> f64| median(runs.iter().map(f).collect());
+        let m = |f: fn(&PeerStages) -> f64| median(&runs.iter().map(f).collect::<Vec<_>>());
         (!runs.is_empty()).then(|| Self {
             encode_ms: m(|r| r.encode_ms),
             encode_chunks: runs[0].encode_chunks,
             prefill_ms: m(|r| r.prefill_ms),
             decode_ms_per_token: {
                 let known: Vec<f64> = runs.iter().filter_map(|r| r.decode_ms_per_token).collect();
-                (!known.is_empty()).then(|| median(known))
+                (!known.is_empty()).then(|| median(&known))
             },
         })
     }
@@ -285,7 +273,7 @@ impl Report {
 
     /// Adds a peer, with ours / peer by median, end to end and per stage.
     pub fn add_peer(&mut self, name: &str, runs: PeerRuns, note: String) {
-        let med = (!runs.runs_ms.is_empty()).then(|| median(runs.runs_ms.clone()));
+        let med = (!runs.runs_ms.is_empty()).then(|| median(&runs.runs_ms));
         let ours = self.end_to_end.p50_ms;
         let stages = PeerStages::median_of(&runs.stages);
         let stage_ratios = stages.map(|p| StageRatios {
@@ -454,26 +442,6 @@ pub struct PeerWork<'a> {
     pub runs: usize,
 }
 
-/// Runs `cmd` and returns its stdout + stderr, or an error with the log's tail.
-fn run_logged(mut cmd: Command, what: &Path) -> Result<String> {
-    let out = cmd.output().map_err(|e| Error::io(what, e))?;
-    let log = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    if !out.status.success() {
-        let lines: Vec<&str> = log.lines().collect();
-        let tail = lines[lines.len().saturating_sub(8)..].join("\n");
-        return Err(Error::Invalid(format!(
-            "{} failed ({}):\n{tail}",
-            what.display(),
-            out.status
-        )));
-    }
-    Ok(log)
-}
-
 /// Stock `llama-mtmd-cli` on the same pair. Each run's figure is what the CLI itself reports
 /// for the work (prompt eval incl. image encodes + token eval), i.e. without process start and
 /// model load.
@@ -511,7 +479,7 @@ impl MtmdCliPeer<'_> {
         if self.no_repack {
             cmd.arg("--no-repack");
         }
-        let log = run_logged(cmd, self.binary)?;
+        let log = run_logged(cmd, self.binary)?.log();
         parse_mtmd_cli(&log).ok_or_else(|| {
             Error::Invalid(format!(
                 "{}: no timing lines in its log",
@@ -626,11 +594,7 @@ pub fn transformers_peer(
         .args(["--max-new-tokens", &w.tokens.to_string()])
         .args(["--threads", &w.threads.to_string()])
         .args(["--runs", &w.runs.to_string()]);
-    let log = run_logged(cmd, script)?;
-    // The script prints one JSON line last; torch may log before it.
-    let last = log.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
-    let v: serde_json::Value = serde_json::from_str(last)
-        .map_err(|e| Error::Invalid(format!("{}: no JSON result line: {e}", script.display())))?;
+    let v = run_json(cmd, script)?;
     let bad = |what: &str| Error::Invalid(format!("{}: no {what} in its output", script.display()));
     let floats = |key: &str| -> Result<Vec<f64>> {
         v[key]

@@ -213,7 +213,7 @@ pub const WORLD_FILE: &str = "world.toml";
 impl SimConfig {
     /// Reads a TOML world config (any subset of the fields; the rest keep their defaults).
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::fsutil::read_text(path)?;
         let cfg: SimConfig = toml::from_str(&text).map_err(|e| Error::Config {
             path: path.display().to_string(),
             msg: e.to_string(),

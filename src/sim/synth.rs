@@ -83,6 +83,7 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &ProgressBar) -> Re
     let summary = writer.finish()?;
     let stats = ActionStats::compute(&Dataset::open(&summary.dir)?, Split::Train)?;
     stats.save(&summary.dir)?;
+    crate::report::write_action_histograms(&stats, &summary.dir)?;
     Ok(SynthSummary {
         written: summary,
         skipped,

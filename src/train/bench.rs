@@ -12,6 +12,7 @@ use crate::action::{Action, ActionContract, Interval};
 use crate::model::lora::{LoraAdapter, TargetModules};
 use crate::model::ops::{self, Kernels};
 use crate::model::{LoadedModel, Mode};
+use crate::stats::median;
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
 use indicatif::ProgressBar;
@@ -69,17 +70,6 @@ pub struct BenchTrainReport {
     pub vision_seconds: Vec<f64>,
     pub vision_median_s: Option<f64>,
     pub torch: Option<serde_json::Value>,
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    let n = s.len();
-    if n % 2 == 1 {
-        s[n / 2]
-    } else {
-        (s[n / 2 - 1] + s[n / 2]) / 2.0
-    }
 }
 
 /// Peak resident set size of this process (`VmHWM`), in bytes.
@@ -277,8 +267,8 @@ fn run_torch(
     let settings_path = opts.work_dir.join("step.json");
     crate::fsutil::write_atomic(&settings_path, settings.to_string().as_bytes())?;
     let files = crate::model::hub::resolve(&opts.model)?;
-    let out = std::process::Command::new(python)
-        .arg(&opts.script)
+    let mut cmd = std::process::Command::new(python);
+    cmd.arg(&opts.script)
         .arg("--checkpoint")
         .arg(&files.dir)
         .arg("--inputs")
@@ -288,37 +278,13 @@ fn run_torch(
         .args(["--threads", &threads.to_string()])
         .args(["--steps", &opts.steps.to_string()])
         .args(["--warmup", &opts.warmup.to_string()])
-        .args(["--vision-runs", &opts.vision_runs.to_string()])
-        .output()
-        .map_err(|e| Error::io(python, e))?;
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    if !out.status.success() {
-        return Err(Error::Invalid(format!(
-            "{} {} failed ({}): {}",
-            python.display(),
-            opts.script.display(),
-            out.status,
-            String::from_utf8_lossy(&out.stderr).trim()
-        )));
-    }
-    let line = stdout.lines().last().unwrap_or_default();
-    serde_json::from_str(line).map_err(|e| {
-        Error::Invalid(format!(
-            "{}: last output line is not JSON ({e}): {line}",
-            opts.script.display()
-        ))
-    })
+        .args(["--vision-runs", &opts.vision_runs.to_string()]);
+    crate::subprocess::run_json(cmd, &opts.script)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn median_of_odd_and_even_counts() {
-        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
-    }
 
     #[test]
     fn peak_rss_is_read_from_proc() {

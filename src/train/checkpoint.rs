@@ -134,7 +134,7 @@ pub(crate) fn start_or_resume(
 /// Reads `state.json` and restores `opt` from a checkpoint folder.
 fn restore_state(dir: &Path, opt: &mut AdamW) -> Result<TrainState> {
     let sp = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+    let text = crate::fsutil::read_text(&sp)?;
     let state: TrainState = serde_json::from_str(&text).map_err(|e| Error::Config {
         path: sp.display().to_string(),
         msg: e.to_string(),

@@ -28,7 +28,7 @@ pub struct Recipe {
     /// Drift-gate thresholds for exports of this model (`litevla validate --thresholds`
     /// reads them from the recipe); default: the gate's defaults.
     #[serde(default)]
-    pub validate: Option<crate::validate::Thresholds>,
+    pub validate: Option<crate::thresholds::Thresholds>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

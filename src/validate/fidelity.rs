@@ -13,7 +13,7 @@ use std::path::Path;
 /// The prompt set: one prompt per non-empty line; `#` starts a comment line; `\n` in a line is
 /// a newline.
 pub fn read_prompts(path: &Path) -> Result<Vec<String>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::fsutil::read_text(path)?;
     let prompts: Vec<String> = text
         .lines()
         .map(str::trim_end)

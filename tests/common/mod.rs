@@ -74,18 +74,43 @@ pub fn line(dir: &Path, n: usize) -> String {
     body.lines().nth(n - 1).unwrap().to_string()
 }
 
-/// Runs the `litevla` binary with `args` (two rayon threads, as CI has).
+/// The `litevla` binary, on two rayon threads as CI has: the one way tests start it.
+pub fn bin() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"));
+    c.env("RAYON_NUM_THREADS", "2");
+    c
+}
+
+/// [`bin`] with `args`.
+pub fn command<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> std::process::Command {
+    let mut c = bin();
+    c.args(args);
+    c
+}
+
+/// Runs `litevla ARGS` to the end.
 pub fn litevla<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .env("RAYON_NUM_THREADS", "2")
-        .output()
-        .expect("run litevla")
+    command(args).output().expect("run litevla")
 }
 
 /// Runs `args`, expects exit `code`, returns stdout then stderr.
 pub fn expect<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S], code: i32) -> String {
-    let o = litevla(args);
+    checked(command(args), args, code)
+}
+
+/// [`expect`] run in `dir` (for paths given relative to it).
+pub fn expect_in<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(
+    dir: &Path,
+    args: &[S],
+    code: i32,
+) -> String {
+    let mut c = command(args);
+    c.current_dir(dir);
+    checked(c, args, code)
+}
+
+fn checked<S: std::fmt::Debug>(mut c: std::process::Command, args: &[S], code: i32) -> String {
+    let o = c.output().expect("run litevla");
     let text = format!(
         "{}{}",
         String::from_utf8_lossy(&o.stdout),
@@ -105,9 +130,7 @@ pub fn kill_when<S: AsRef<std::ffi::OsStr>>(
     ready: impl Fn(&Path) -> bool,
 ) -> bool {
     use std::time::{Duration, Instant};
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_litevla"))
-        .args(args)
-        .env("RAYON_NUM_THREADS", "2")
+    let mut child = command(args)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()

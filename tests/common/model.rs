@@ -24,9 +24,26 @@ pub fn tiny(tmp: &Path) -> (PathBuf, LoadedModel) {
 
 pub fn tiny_with(tmp: &Path, dtype: WeightDtype) -> (PathBuf, LoadedModel) {
     let dir = tmp.join("tiny");
-    write_scaffold(Preset::Tiny, &dir, 0, dtype, &ProgressBar::hidden(), false).unwrap();
-    let lm = LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
-    (dir, lm)
+    scaffold_tiny(&dir, 0, dtype);
+    (dir.clone(), load_model(&dir))
+}
+
+/// A tiny scaffold (HF's init) from `seed`, written to `dir`.
+pub fn scaffold_tiny(dir: &Path, seed: u64, dtype: WeightDtype) {
+    write_scaffold(
+        Preset::Tiny,
+        dir,
+        seed,
+        dtype,
+        &ProgressBar::hidden(),
+        false,
+    )
+    .unwrap();
+}
+
+/// The checkpoint in `dir`, loaded on the CPU.
+pub fn load_model(dir: &Path) -> LoadedModel {
+    LoadedModel::load(dir.to_str().unwrap(), &Device::Cpu).unwrap()
 }
 
 /// Logits at every position of `ids` (with image features for its `<image>` slots): (seq, vocab).

@@ -11,7 +11,7 @@ episodes, and reports the validation MAE of angular_z against the constant (trai
 One tile per frame (the frame at the tower's size), so a dataset's frames must be that size.
 Used for docs/recipes.md "Why the policy does not steer".
 
-    python scripts/probe_steering.py --data D --model CHECKPOINT [--steps 800]
+    python research/probes/probe_steering.py --data D --model CHECKPOINT [--steps 800]
 """
 import argparse
 import json

@@ -5,7 +5,7 @@ codec, read from a fine-tune's contract.json), tower frozen, batch 16, one 256 p
 prints the validation angular_z MAE (argmax bin centre, linear token teacher-forced) every 100
 steps beside the constant (train median). Used for docs/recipes.md "Why the policy does not steer".
 
-    python scripts/probe_full_finetune.py DATA CHECKPOINT CONTRACT.json STEPS LR
+    python research/probes/probe_full_finetune.py DATA CHECKPOINT CONTRACT.json STEPS LR
 """
 import json,sys,torch,numpy as np
 from PIL import Image

@@ -5,7 +5,7 @@ first answer token) and one position later (the teacher-forced linear_x bin toke
 which predicts the second). Go-to frames only; train / val split of splits.json. Used for
 docs/recipes.md "The turn rate first".
 
-    python scripts/probe_answer_position.py DATA CHECKPOINT CONTRACT.json
+    python research/probes/probe_answer_position.py DATA CHECKPOINT CONTRACT.json
 """
 import json,sys,numpy as np,torch
 from PIL import Image
