@@ -67,11 +67,24 @@ impl Error {
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+thread_local! {
+    static GUARDED: std::cell::Cell<u32> = const { std::cell::Cell::new(0) };
+}
+
+/// Whether this thread is inside [`catch_panic`]: a panic hook that aborts on every panic (the
+/// fuzzers') lets these through, since they come back as errors.
+pub fn panic_is_guarded() -> bool {
+    GUARDED.with(|g| g.get() > 0)
+}
+
 /// Runs `f`, turning a panic inside it into its message: for third-party readers that panic on
 /// malformed input (candle's GGUF header, the parquet crate), so a bad file is an error naming
 /// it, not a crash. Not for our own code, whose panics are bugs to fix.
 pub fn catch_panic<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|panic| {
+    GUARDED.with(|g| g.set(g.get() + 1));
+    let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    GUARDED.with(|g| g.set(g.get() - 1));
+    caught.map_err(|panic| {
         panic
             .downcast_ref::<&str>()
             .map(|s| s.to_string())

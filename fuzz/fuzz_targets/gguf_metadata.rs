@@ -5,6 +5,9 @@
 //! metadata, and the same tensor table for the tensors that writer stores (F32 and F16).
 #![no_main]
 
+#[path = "../common/guarded.rs"]
+mod guarded;
+
 use candle_core::quantized::gguf_file::Content;
 use candle_core::quantized::GgmlDType;
 use libfuzzer_sys::fuzz_target;
@@ -12,10 +15,8 @@ use litevla::action::ActionContract;
 use litevla::export::gguf::{self, StoreType, TensorHeader};
 use litevla::export::{read_gguf, tensor_rows};
 use litevla::runtime::llama::CONTRACT_KEY;
-use std::cell::Cell;
 use std::collections::{BTreeMap, HashSet};
 use std::path::Path;
-use std::sync::{Mutex, Once};
 
 /// Tensor bytes the round trip writes per input at most (zeros; shapes come from the input).
 const DATA_BUDGET: usize = 1 << 20;
@@ -82,29 +83,8 @@ fn round_trip(c: &Content) {
     assert_eq!(tensor_rows(&back), want, "tensor table");
 }
 
-thread_local!(static IN_READER: Cell<bool> = const { Cell::new(false) });
-static HOOK: Once = Once::new();
-static SEEN: Mutex<Option<HashSet<String>>> = Mutex::new(None);
-
-fuzz_target!(|data: &[u8]| {
-    // `read_gguf` turns a panic inside candle's reader into an error (candle 0.11.1 divides by
-    // a zero `general.alignment`). libFuzzer's hook would abort before that catch, so inside
-    // the reader each distinct panic site is only printed once; anywhere else it is a crash.
-    HOOK.call_once(|| {
-        let libfuzzer_hook = std::panic::take_hook();
-        std::panic::set_hook(Box::new(move |info| {
-            if !IN_READER.get() {
-                return libfuzzer_hook(info);
-            }
-            let site = info.location().map(|l| l.to_string()).unwrap_or_default();
-            if SEEN.lock().unwrap().get_or_insert_default().insert(site) {
-                eprintln!("gguf_metadata: guarded panic in the reader: {info}");
-            }
-        }));
-    });
-    IN_READER.set(true);
+fuzz_target!(init: guarded::abort_unless_guarded(), |data: &[u8]| {
     let read = read_gguf(&mut std::io::Cursor::new(data), "fuzz.gguf");
-    IN_READER.set(false);
     let Ok(c) = read else {
         return;
     };

@@ -3,10 +3,13 @@
 //! weight per column of every matrix, and a GGUF one reads back as it is written out.
 #![no_main]
 
+#[path = "../common/guarded.rs"]
+mod guarded;
+
 use libfuzzer_sys::fuzz_target;
 use litevla::calibrate::Imatrix;
 
-fuzz_target!(|data: &[u8]| {
+fuzz_target!(init: guarded::abort_unless_guarded(), |data: &[u8]| {
     let Ok(m) = Imatrix::from_bytes(data, "fuzz.imatrix") else {
         return;
     };

@@ -5,6 +5,9 @@
 //! indices (so the row's action vector covers them), and each frame loads at the camera size.
 #![no_main]
 
+#[path = "../common/guarded.rs"]
+mod guarded;
+
 #[path = "../common/lerobot_dir.rs"]
 mod lerobot_dir;
 
@@ -78,7 +81,7 @@ fn source_rows(path: &Path, opts: &ImportOptions) -> Vec<(f64, f64, Vec<f64>)> {
     .collect()
 }
 
-fuzz_target!(|data: &[u8]| {
+fuzz_target!(init: guarded::abort_unless_guarded(), |data: &[u8]| {
     let Some((info, parquet)) = lerobot_dir::split(data) else {
         return;
     };

@@ -242,19 +242,8 @@ fn read_gguf<R: Read + Seek>(r: &mut R, len: u64, origin: &str) -> Result<Imatri
                 info.ggml_dtype
             )));
         }
-        // Checked before candle allocates the tensor: a corrupt shape is an error, not an
-        // allocation of its size.
-        let bytes = info
-            .shape
-            .dims()
-            .iter()
-            .try_fold(4u128, |a, &d| a.checked_mul(d as u128));
-        let end = bytes.map(|b| c.tensor_data_offset as u128 + info.offset as u128 + b);
-        if end.is_none_or(|e| e > u128::from(len)) {
-            return Err(tensor_err(format!(
-                "shape {:?} runs past the end of the file",
-                info.shape.dims()
-            )));
+        if let Some(why) = crate::export::unreadable_tensor(&c, info, len) {
+            return Err(tensor_err(why));
         }
         let values = c
             .tensor(r, name, &candle_core::Device::Cpu)
@@ -463,6 +452,20 @@ mod tests {
             e.contains("blk.0.attn_q.weight") && e.contains("non-finite"),
             "{e}"
         );
+    }
+
+    /// The fuzzer's find (fuzz/regressions/imatrix_file/): a tensor with a zero dimension, which
+    /// candle 0.11.1 reads through a dangling pointer (an abort in debug builds).
+    #[test]
+    fn a_tensor_without_elements_is_refused_before_candle_reads_it() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/fuzz/regressions/imatrix_file/zero-element-tensor.gguf"
+        );
+        let e = Imatrix::from_bytes(&std::fs::read(path).unwrap(), "zero.gguf")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("zero.gguf") && e.contains("no elements"), "{e}");
     }
 
     #[test]

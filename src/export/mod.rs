@@ -11,7 +11,7 @@ pub mod quantize;
 use crate::action::contract::{ActionContract, CONTRACT_FILE};
 use crate::model::{hub, Idefics3Config};
 use crate::{Error, Result};
-use candle_core::quantized::gguf_file::Content;
+use candle_core::quantized::gguf_file::{Content, TensorInfo};
 use candle_core::quantized::GgmlDType;
 use gguf::{StoreType, TensorHeader};
 use indicatif::ProgressBar;
@@ -107,6 +107,31 @@ pub fn read_gguf<R: std::io::Read + std::io::Seek>(r: &mut R, origin: &str) -> R
         Err(why) => Err(bad(format!(
             "malformed GGUF header (candle's reader: {why})"
         ))),
+    }
+}
+
+/// Why candle must not read tensor `info` of `c` from a file of `len` bytes, if it must not:
+/// no elements (candle 0.11.1 casts the empty buffer's dangling pointer to the element type,
+/// undefined behaviour that debug builds abort on; found by fuzzing imatrix files), or data
+/// running past the end of the file (candle would first allocate the size the header claims).
+pub fn unreadable_tensor(c: &Content, info: &TensorInfo, len: u64) -> Option<String> {
+    let dims = info.shape.dims();
+    let elements = dims
+        .iter()
+        .try_fold(1u128, |a, &d| a.checked_mul(d as u128));
+    let (block, size) = (
+        info.ggml_dtype.block_size() as u128,
+        info.ggml_dtype.type_size() as u128,
+    );
+    let end = elements
+        .and_then(|n| (n / block).checked_mul(size))
+        .map(|b| c.tensor_data_offset as u128 + info.offset as u128 + b);
+    if elements == Some(0) {
+        Some(format!("shape {dims:?} has no elements"))
+    } else if end.is_none_or(|e| e > u128::from(len)) {
+        Some(format!("shape {dims:?} runs past the end of the file"))
+    } else {
+        None
     }
 }
 

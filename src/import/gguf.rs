@@ -92,6 +92,15 @@ impl GgufFile {
             name: name.to_string(),
             msg,
         };
+        let info = self
+            .content
+            .tensor_infos
+            .get(name)
+            .ok_or_else(|| bad("not in the file".into()))?;
+        let len = self.file.metadata().map_err(|e| bad(e.to_string()))?.len();
+        if let Some(why) = crate::export::unreadable_tensor(&self.content, info, len) {
+            return Err(bad(why));
+        }
         let q = self
             .content
             .tensor(&mut self.file, name, &Device::Cpu)
