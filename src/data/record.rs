@@ -285,8 +285,11 @@ pub(crate) struct SequenceTracker {
 #[derive(Debug)]
 struct Current {
     episode: u64,
-    /// Line of each step so far, by step.
-    lines: Vec<usize>,
+    /// Line of each step seen, by step. A map, not a vector filled up to the step: a step
+    /// number is input, and a huge one must not size an allocation (found by fuzzing).
+    lines: std::collections::BTreeMap<u64, usize>,
+    /// The step that should come next.
+    next: u64,
     done: bool,
 }
 
@@ -317,25 +320,29 @@ impl SequenceTracker {
             }
             self.current = Some(Current {
                 episode,
-                lines: Vec::new(),
+                lines: Default::default(),
+                next: 0,
                 done: false,
             });
         }
         let c = self.current.as_mut().expect("set above");
-        let expected = c.lines.len() as u64;
+        let expected = c.next;
         if step < expected {
+            // A step that was jumped over counts as the jump's: the first seen at or after it.
+            let first_line = c.lines.range(step..).next().map_or(line, |(_, &l)| l);
             return Some(ProblemKind::DuplicateStep {
                 episode,
                 step,
-                first_line: c.lines[step as usize],
+                first_line,
             });
         }
         if c.done {
             return Some(ProblemKind::AfterDone { episode, step });
         }
         c.done = done == Some(true);
-        // Fill a gap so later steps are judged against where the episode now is.
-        c.lines.resize(step as usize + 1, line);
+        // After a gap, later steps are judged against where the episode now is.
+        c.lines.insert(step, line);
+        c.next = step.saturating_add(1);
         (step != expected && !forgive).then_some(ProblemKind::StepOrder {
             episode,
             step,
@@ -474,6 +481,38 @@ mod tests {
         assert_eq!(
             t.observe(7, &rec(0, 5, None)),
             Some(ProblemKind::EpisodeNotContiguous(0))
+        );
+    }
+
+    /// A step number is input: a huge one is a step-order problem, not an allocation of its
+    /// size (the LeRobot fuzzer's find: a frame index of 2^44 aborted the import), and a step
+    /// jumped over reports the line that jumped.
+    #[test]
+    fn a_huge_step_is_a_problem_not_an_allocation() {
+        let rec = |step| Record {
+            episode: 0,
+            step,
+            instruction: "i".into(),
+            action: Action::ZERO,
+            done: None,
+        };
+        let mut t = SequenceTracker::default();
+        assert_eq!(t.observe(1, &rec(0)), None);
+        assert!(matches!(
+            t.observe(2, &rec(1 << 44)),
+            Some(ProblemKind::StepOrder { expected: 1, .. })
+        ));
+        assert!(matches!(
+            t.observe(3, &rec(u64::MAX)),
+            Some(ProblemKind::StepOrder { .. })
+        ));
+        assert_eq!(
+            t.observe(4, &rec(7)),
+            Some(ProblemKind::DuplicateStep {
+                episode: 0,
+                step: 7,
+                first_line: 2
+            })
         );
     }
 
