@@ -125,7 +125,9 @@ fn in_place<T>(f: impl FnOnce(&Path) -> T) -> T {
     let demo = scaffold_demo();
     // A test that failed while holding the lock left the folder changed; it is restored anyway.
     let _turn = HOME.lock().unwrap_or_else(|e| e.into_inner());
-    std::fs::remove_dir_all(&demo.home).unwrap();
+    if demo.home.exists() {
+        std::fs::remove_dir_all(&demo.home).unwrap();
+    }
     cp_a(&demo.out, &demo.home);
     f(&demo.home)
 }
