@@ -2,8 +2,10 @@
 //! file names, streaming sha256 digests, and the export manifest. Export writes these,
 //! runtime, demo and release read them; this module depends on neither.
 
+pub mod adapter;
 pub mod manifest;
 
+pub use adapter::{QuantizedBase, ADAPTER_BASE_KEY, ADAPTER_MMPROJ_KEY, QUANTIZED_BASE_FILE};
 pub use manifest::{ImatrixRef, Manifest, OutputFile, PairCheck, TensorRow};
 
 /// GGUF key holding the whole action contract: export writes it, the runtime reads it.

@@ -3,7 +3,8 @@
 
 use super::policy_args::PolicyArgs;
 use crate::runtime::bench::{
-    histogram_svg, measure, transformers_peer, MtmdCliPeer, PeerWork, Report, RunInfo,
+    histogram_svg, measure, transformers_peer, MtmdCliPeer, PeerRuns, PeerStages, PeerWork, Report,
+    RunInfo, Sample,
 };
 use crate::runtime::{open_policy, PolicySpec};
 use anyhow::{bail, Context, Result};
@@ -49,6 +50,14 @@ pub struct BenchArgs {
     /// Candle checkpoint the transformers peer runs (default: the manifest's source, else --model).
     #[arg(long)]
     pub peer_checkpoint: Option<String>,
+    /// Another policy measured in this run as a peer, in alternating blocks (A B B A, so a
+    /// machine that slows down or speeds up weighs on both alike): e.g. the merged Q4_K_M file
+    /// beside a base + `--lora`. Same engine options, without the adapter.
+    #[arg(long, value_name = "MODEL")]
+    pub versus: Option<String>,
+    /// The --versus policy's mmproj (default: the one export wrote beside it).
+    #[arg(long, requires = "versus")]
+    pub versus_mmproj: Option<PathBuf>,
 }
 
 /// Frames in `dir`, by name; or one rendered synthetic frame in `tmp`.
@@ -93,6 +102,45 @@ fn progress_bar(what: &'static str) -> ProgressBar {
         )
 }
 
+/// `a` and `b` measured in four blocks of a quarter of the runs each, A B B A, after each's
+/// warmup: both see the same drift of a shared machine.
+fn measure_abba(
+    (a, b): (
+        &mut dyn crate::policy::Policy,
+        &mut dyn crate::policy::Policy,
+    ),
+    frames: &[PathBuf],
+    instruction: &str,
+    (warmup, runs): (usize, usize),
+    pb: &ProgressBar,
+) -> Result<(Vec<Sample>, Vec<Sample>)> {
+    let quarter = runs.div_ceil(4).max(1);
+    let hidden = ProgressBar::hidden();
+    let (mut sa, mut sb) = (Vec::new(), Vec::new());
+    pb.set_length(4 * quarter as u64);
+    for (block, first) in [(0, true), (1, true), (2, false), (3, false)] {
+        let w = if first { warmup } else { 0 };
+        let (policy, out): (&mut dyn crate::policy::Policy, _) = match block {
+            0 | 3 => (&mut *a, &mut sa),
+            _ => (&mut *b, &mut sb),
+        };
+        out.extend(measure(policy, frames, instruction, w, quarter, &hidden)?);
+        pb.inc(quarter as u64);
+    }
+    Ok((sa, sb))
+}
+
+/// A sample's split in the peer table's terms (one encode per frame in-process).
+fn sample_stages(s: &Sample) -> PeerStages {
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    PeerStages {
+        encode_ms: ms(s.timings.encode),
+        encode_chunks: 1,
+        prefill_ms: ms(s.timings.prefill),
+        decode_ms_per_token: (s.tokens > 1).then(|| ms(s.timings.decode) / (s.tokens - 1) as f64),
+    }
+}
+
 /// The checkpoint the GGUF was exported from, per the manifest export wrote beside it.
 fn manifest_source(text: &Path) -> Option<String> {
     Some(crate::artifact::Manifest::beside(text).ok()??.1.source)
@@ -110,15 +158,46 @@ pub fn run(a: BenchArgs) -> Result<ExitCode> {
 fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
     let spec = a.policy.spec();
     let mut policy = open_policy(&spec).with_context(|| format!("opening {}", a.policy.model))?;
+    let versus = a
+        .versus
+        .as_ref()
+        .map(|m| {
+            let s = PolicySpec {
+                model: m.clone(),
+                mmproj: a.versus_mmproj.clone(),
+                engine: crate::runtime::EngineOptions {
+                    lora: None,
+                    ..spec.engine.clone()
+                },
+                ..Default::default()
+            };
+            open_policy(&s).with_context(|| format!("opening --versus {m}"))
+        })
+        .transpose()?;
     let pb = progress_bar("bench");
-    let samples = measure(
-        policy.as_mut(),
-        frames,
-        &a.instruction,
-        a.warmup,
-        a.runs,
-        &pb,
-    )?;
+    let (samples, versus_samples) = match versus {
+        None => (
+            measure(
+                policy.as_mut(),
+                frames,
+                &a.instruction,
+                a.warmup,
+                a.runs,
+                &pb,
+            )?,
+            None,
+        ),
+        Some(mut other) => {
+            let (a_s, b_s) = measure_abba(
+                (policy.as_mut(), other.as_mut()),
+                frames,
+                &a.instruction,
+                (a.warmup, a.runs),
+                &pb,
+            )?;
+            (a_s, Some(b_s))
+        }
+    };
     pb.finish_and_clear();
     drop(policy);
     let gguf = spec.is_gguf();
@@ -139,6 +218,15 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
         build: build_description(gguf),
     };
     let mut report = Report::new(info, &samples)?;
+    if let (Some(v), Some(m)) = (&versus_samples, &a.versus) {
+        let peer = PeerRuns {
+            runs_ms: v.iter().map(|s| s.total.as_secs_f64() * 1e3).collect(),
+            stages: v.iter().map(sample_stages).collect(),
+            build: None,
+        };
+        let note = "same process and frames, A B B A blocks; ours / it per stage".to_string();
+        report.add_peer(&format!("--versus {m}"), peer, note);
+    }
     if a.peers {
         let work = PeerWork {
             frame: &frames[0],

@@ -8,12 +8,47 @@ pub struct FineTuneArgs {
     /// The embedded default is the demo recipe (recipes/demo.toml).
     #[command(flatten)]
     pub recipe: super::recipe_args::RecipeArgs,
+    /// Train over the weights that ship: the text GGUF `litevla export` made from the recipe's
+    /// base (e.g. its Q4_K_M file), dequantized, with the vision tower as its mmproj holds it.
+    /// The adapter applies to that file only (`litevla export-adapter`, then `--lora`).
+    #[arg(long, value_name = "FILE.gguf")]
+    pub quantized_base: Option<std::path::PathBuf>,
+    /// The mmproj of that pair (default: the one export wrote beside it).
+    #[arg(long, requires = "quantized_base")]
+    pub quantized_mmproj: Option<std::path::PathBuf>,
 }
 
 pub fn run(args: FineTuneArgs) -> anyhow::Result<ExitCode> {
     let a = &args.recipe;
     let (text, origin) = a.text(crate::train::recipe::DEMO, "embedded demo recipe")?;
-    let recipe = crate::train::Recipe::parse(&text, &origin, &a.sets)?;
+    let mut recipe = crate::train::Recipe::parse(&text, &origin, &a.sets)?;
+    if let Some(gguf) = &args.quantized_base {
+        let pair = crate::runtime::PolicySpec {
+            model: gguf.display().to_string(),
+            mmproj: args.quantized_mmproj.clone(),
+            ..Default::default()
+        };
+        let mmproj = pair.mmproj_path()?;
+        let dir = recipe.output.join("quantized-base");
+        let bar = crate::progress::bar(0, "quantized base", "tensors");
+        let b = crate::import::dequantized::dequantized_base(
+            &recipe.base_model,
+            gguf,
+            &mmproj,
+            &dir,
+            &bar,
+        )
+        .with_context(|| format!("reading the quantized base {}", gguf.display()))?;
+        bar.finish_and_clear();
+        println!(
+            "training over {} + {} (text types {:?}), dequantized into {}",
+            b.text.path,
+            b.mmproj.path,
+            b.text_types,
+            dir.display()
+        );
+        recipe.base_model = dir.display().to_string();
+    }
     let s = crate::train::fine_tune(&recipe, a.resume, true)
         .with_context(|| format!("fine-tuning with {origin}"))?;
     let e = &s.eval;

@@ -6,6 +6,7 @@ mod calibrate;
 mod data;
 mod demo;
 mod export;
+mod export_adapter;
 mod fidelity;
 mod fine_tune;
 mod infer;
@@ -64,6 +65,9 @@ pub enum Command {
     Merge(merge::MergeArgs),
     /// Write the GGUF text model + mmproj (+ manifest) that stock llama.cpp runs.
     Export(export::ExportArgs),
+    /// Write a PEFT LoRA adapter as llama.cpp's adapter GGUF, applied at runtime with --lora
+    /// over the base text GGUF (quantized or not), as convert_lora_to_gguf.py writes it.
+    ExportAdapter(export_adapter::ExportAdapterArgs),
     Calibrate(calibrate::CalibrateArgs),
     /// End-to-end latency of a policy (GGUF pair or checkpoint), with peers; see docs/runtime.md.
     Bench(bench::BenchArgs),
@@ -125,6 +129,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::FineTune(a) => fine_tune::run(a),
         Command::Merge(a) => merge::run(a),
         Command::Export(a) => export::run(a),
+        Command::ExportAdapter(a) => export_adapter::run(a),
         Command::Calibrate(a) => calibrate::run(a),
         Command::Validate(a) => validate::run(a),
         Command::Verify(a) => verify::run(a),

@@ -1,6 +1,6 @@
 //! The flags every command that runs a policy shares: which policy, and how its engine runs.
 
-use crate::runtime::{EngineOptions, PolicySpec, ReleaseGate};
+use crate::runtime::{EngineOptions, PolicySpec, ReleaseGate, RuntimeLora};
 use std::path::PathBuf;
 
 /// One policy to load through [`crate::runtime::open_policy`].
@@ -80,6 +80,13 @@ pub struct EngineArgs {
     /// Encode both image chunks even when they are the same pixels (stock llama.cpp's work).
     #[arg(long)]
     pub no_tile_reuse: bool,
+    /// A LoRA adapter GGUF (`litevla export-adapter`) llama.cpp applies over the text GGUF's
+    /// weights at runtime; refused unless it was made for that base.
+    #[arg(long, value_name = "ADAPTER.gguf")]
+    pub lora: Option<PathBuf>,
+    /// The adapter's scale (1: as trained).
+    #[arg(long, default_value_t = 1.0, requires = "lora")]
+    pub lora_scale: f32,
 }
 
 impl EngineArgs {
@@ -96,6 +103,10 @@ impl EngineArgs {
             mmproj_gpu: !self.mmproj_cpu,
             no_repack: self.no_repack.then_some(true),
             reuse_tile_embedding: !self.no_tile_reuse,
+            lora: self.lora.clone().map(|path| RuntimeLora {
+                path,
+                scale: self.lora_scale,
+            }),
             ..EngineOptions::default()
         }
     }

@@ -3,7 +3,7 @@
 
 use super::policy_args::EngineArgs;
 use crate::data::{Dataset, Split};
-use crate::runtime::PolicySpec;
+use crate::runtime::{EngineOptions, PolicySpec};
 use crate::validate::sensitivity::GroupBy;
 use crate::validate::{
     frames, release_record, validate, write_report, Judged, Report, Specs, Thresholds, ValFrame,
@@ -215,7 +215,12 @@ fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyh
         .as_deref()
         .map(crate::release::sign::load_signing_key)
         .transpose()?;
-    let engine = a.engine.options();
+    // `--lora` is the candidate's: the reference is what it was trained to compute (candle on
+    // the dequantized base + the PEFT adapter), and an F32 file of the base is another model.
+    let engine = EngineOptions {
+        lora: None,
+        ..a.engine.options()
+    };
     let spec = |model: String, adapter: Option<PathBuf>, mmproj: Option<PathBuf>| PolicySpec {
         model,
         adapter,
@@ -223,10 +228,16 @@ fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyh
         engine: engine.clone(),
         ..Default::default()
     };
+    let mut candidate = spec(candidate.to_string(), None, a.mmproj.clone());
+    candidate.engine.lora = a.engine.options().lora;
+    let f32_gguf = match candidate.engine.lora {
+        None => f32_path(a).map(|p| spec(p.display().to_string(), None, None)),
+        Some(_) => None,
+    };
     let specs = Specs {
         reference: spec(a.reference.clone(), a.reference_adapter.clone(), None),
-        candidate: spec(candidate.to_string(), None, a.mmproj.clone()),
-        f32_gguf: f32_path(a).map(|p| spec(p.display().to_string(), None, None)),
+        candidate,
+        f32_gguf,
     };
     let (frames, bar) = frames_and_bar(
         a,

@@ -18,6 +18,10 @@ pub struct VerifyArgs {
     /// else at the path it was validated under).
     #[arg(long)]
     pub mmproj: Option<PathBuf>,
+    /// The LoRA adapter GGUF to check, for a record of a base + adapter (default: the record's
+    /// file, beside --model, beside the record, else at the path it was validated under).
+    #[arg(long)]
+    pub lora: Option<PathBuf>,
     /// Require a valid ed25519 signature (FILE.sig) under this public key (PEM).
     #[arg(long)]
     pub public_key: Option<PathBuf>,
@@ -28,6 +32,7 @@ pub fn run(a: VerifyArgs) -> Result<ExitCode> {
         &a.record,
         a.model.as_deref(),
         a.mmproj.as_deref(),
+        a.lora.as_deref(),
         a.public_key.as_deref(),
     ) {
         Ok(v) => v,
@@ -53,5 +58,11 @@ pub fn run(a: VerifyArgs) -> Result<ExitCode> {
         v.mmproj.sha256,
         a.record.display()
     );
+    if let Some(l) = &v.lora {
+        println!(
+            "  with the LoRA adapter {} ({} bytes, sha256 {})",
+            l.path, l.bytes, l.sha256
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -3,6 +3,7 @@
 //! convert_hf_to_gguf.py lays it out, plus a manifest. Quantized files come from llama.cpp's
 //! quantizer run on our F32 file.
 
+pub mod adapter;
 pub mod gguf;
 pub mod metadata;
 pub mod names;

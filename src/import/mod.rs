@@ -15,6 +15,7 @@
 //! - the tokenizer from the file's vocabulary ([`tokenizer::from_gguf`]);
 //! - vision tower and connector: scaffolded (seeded, like any scaffold).
 
+pub mod dequantized;
 pub mod gguf;
 pub mod tokenizer;
 

@@ -6,6 +6,7 @@
 
 use super::linear::{Dropout, LoraLayer};
 use super::smolvlm::SmolVlm;
+use crate::action::contract::CONTRACT_FILE;
 use crate::{Error, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
@@ -17,6 +18,9 @@ use std::sync::{Arc, Mutex};
 
 pub const CONFIG_FILE: &str = "adapter_config.json";
 pub const WEIGHTS_FILE: &str = "adapter_model.safetensors";
+/// Where the fine-tune writes the contract: `OUT/contract.json` beside `OUT/adapter/`, and
+/// `checkpoint-N/contract.json` inside a checkpoint folder (which is itself an adapter dir).
+pub const ADAPTER_CONTRACT_FILE: &str = "contract.json";
 
 /// The 7 projections of every text decoder layer (the paper's and HF's SmolVLM recipe).
 pub const TEXT_TARGETS: &str =
@@ -163,67 +167,9 @@ impl LoraAdapter {
 
     /// Loads a PEFT adapter folder and attaches it to `model`.
     pub fn load(model: &mut SmolVlm, dir: &Path) -> Result<Self> {
-        let cfg_path = dir.join(CONFIG_FILE);
-        let text = crate::fsutil::read_text(&cfg_path)?;
-        let bad = |msg: String| Error::Config {
-            path: cfg_path.display().to_string(),
-            msg,
-        };
-        let raw: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        // PEFT options that change which modules or how they are adapted; litevla reads none.
-        for key in [
-            "layers_to_transform",
-            "layers_pattern",
-            "exclude_modules",
-            "target_parameters",
-            "trainable_token_indices",
-            "layer_replication",
-        ] {
-            if raw.get(key).is_some_and(|v| !v.is_null()) {
-                return Err(bad(format!("{key} is not supported")));
-            }
-        }
-        for key in ["lora_bias", "use_qalora"] {
-            if raw
-                .get(key)
-                .is_some_and(|v| v != &serde_json::Value::Bool(false))
-            {
-                return Err(bad(format!("{key} is not supported")));
-            }
-        }
-        let f: PeftConfigFile = serde_json::from_value(raw).map_err(|e| bad(e.to_string()))?;
-        if f.peft_type != "LORA" {
-            return Err(bad(format!("peft_type {:?} is not LORA", f.peft_type)));
-        }
-        let unsupported = [
-            (f.bias != "none", "bias other than \"none\""),
-            (f.fan_in_fan_out, "fan_in_fan_out"),
-            (f.use_dora, "use_dora"),
-            (!f.rank_pattern.is_empty(), "rank_pattern"),
-            (!f.alpha_pattern.is_empty(), "alpha_pattern"),
-            (
-                f.modules_to_save.as_ref().is_some_and(|m| !m.is_empty()),
-                "modules_to_save",
-            ),
-        ];
-        if let Some((_, what)) = unsupported.iter().find(|(on, _)| *on) {
-            return Err(bad(format!("{what} is not supported")));
-        }
-        let config = LoraConfig {
-            r: f.r,
-            alpha: f.lora_alpha,
-            dropout: f.lora_dropout,
-            targets: f.target_modules,
-            base_model: f.base_model_name_or_path.unwrap_or_default(),
-            use_rslora: f.use_rslora,
-        };
-        let w_path = dir.join(WEIGHTS_FILE);
+        let config = read_config(dir)?;
+        let (w_path, mut tensors) = read_weights(dir)?;
         let wname = w_path.display().to_string();
-        let mut tensors =
-            candle_core::safetensors::load(&w_path, &Device::Cpu).map_err(|e| Error::Weights {
-                path: wname.clone(),
-                msg: e.to_string(),
-            })?;
         let r = config.r;
         let adapter = Self::attach(model, config, |module, out_dim, in_dim, dev| {
             let mut take = |which: &str, shape: (usize, usize)| -> Result<Tensor> {
@@ -374,6 +320,104 @@ impl LoraAdapter {
     }
 }
 
+/// The adapter's `adapter_config.json`, refused when it uses a PEFT option litevla does not
+/// implement.
+pub fn read_config(dir: &Path) -> Result<LoraConfig> {
+    let cfg_path = dir.join(CONFIG_FILE);
+    let text = crate::fsutil::read_text(&cfg_path)?;
+    let bad = |msg: String| Error::Config {
+        path: cfg_path.display().to_string(),
+        msg,
+    };
+    let raw: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    // PEFT options that change which modules or how they are adapted; litevla reads none.
+    for key in [
+        "layers_to_transform",
+        "layers_pattern",
+        "exclude_modules",
+        "target_parameters",
+        "trainable_token_indices",
+        "layer_replication",
+    ] {
+        if raw.get(key).is_some_and(|v| !v.is_null()) {
+            return Err(bad(format!("{key} is not supported")));
+        }
+    }
+    for key in ["lora_bias", "use_qalora"] {
+        if raw
+            .get(key)
+            .is_some_and(|v| v != &serde_json::Value::Bool(false))
+        {
+            return Err(bad(format!("{key} is not supported")));
+        }
+    }
+    let f: PeftConfigFile = serde_json::from_value(raw).map_err(|e| bad(e.to_string()))?;
+    if f.peft_type != "LORA" {
+        return Err(bad(format!("peft_type {:?} is not LORA", f.peft_type)));
+    }
+    let unsupported = [
+        (f.bias != "none", "bias other than \"none\""),
+        (f.fan_in_fan_out, "fan_in_fan_out"),
+        (f.use_dora, "use_dora"),
+        (!f.rank_pattern.is_empty(), "rank_pattern"),
+        (!f.alpha_pattern.is_empty(), "alpha_pattern"),
+        (
+            f.modules_to_save.as_ref().is_some_and(|m| !m.is_empty()),
+            "modules_to_save",
+        ),
+    ];
+    if let Some((_, what)) = unsupported.iter().find(|(on, _)| *on) {
+        return Err(bad(format!("{what} is not supported")));
+    }
+    Ok(LoraConfig {
+        r: f.r,
+        alpha: f.lora_alpha,
+        dropout: f.lora_dropout,
+        targets: f.target_modules,
+        base_model: f.base_model_name_or_path.unwrap_or_default(),
+        use_rslora: f.use_rslora,
+    })
+}
+
+/// The adapter's tensors under PEFT's names, and the file they came from.
+pub fn read_weights(dir: &Path) -> Result<(std::path::PathBuf, HashMap<String, Tensor>)> {
+    let w_path = dir.join(WEIGHTS_FILE);
+    let tensors =
+        candle_core::safetensors::load(&w_path, &Device::Cpu).map_err(|e| Error::Weights {
+            path: w_path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+    Ok((w_path, tensors))
+}
+
+/// `contract.json` or `action_contract.json` in the adapter folder, else `contract.json` in
+/// its parent (the fine-tune's output folder).
+pub fn find_contract(adapter: &Path) -> Option<std::path::PathBuf> {
+    let here = [ADAPTER_CONTRACT_FILE, CONTRACT_FILE].map(|n| adapter.join(n));
+    let above = adapter.parent().map(|p| p.join(ADAPTER_CONTRACT_FILE));
+    here.into_iter().chain(above).find(|p| p.is_file())
+}
+
+/// The contract that goes with `adapter`: `given`, else the one [`find_contract`] finds; none
+/// is an error unless `none_ok` (a plain PEFT adapter made outside litevla).
+pub fn contract_path(
+    adapter: &Path,
+    given: Option<&Path>,
+    none_ok: bool,
+) -> Result<Option<std::path::PathBuf>> {
+    match (given, find_contract(adapter)) {
+        (Some(p), _) => Ok(Some(p.to_path_buf())),
+        (None, found @ Some(_)) => Ok(found),
+        (None, None) if none_ok => Ok(None),
+        (None, None) => Err(Error::Contract(format!(
+            "no action contract for adapter {}: none of {ADAPTER_CONTRACT_FILE} / {CONTRACT_FILE} \
+             there or {ADAPTER_CONTRACT_FILE} in its parent; pass --contract FILE (or \
+             --no-contract)",
+            adapter.display()
+        ))),
+    }
+}
+
 /// PEFT's saved name (the adapter name `default` stripped).
 pub fn tensor_name(module: &str, which: &str) -> String {
     format!("base_model.model.{module}.{which}.weight")
@@ -394,6 +438,21 @@ mod tests {
     use crate::model::smolvlm::tests::{loss, micro_config, random_varmap_model};
     use crate::model::Mode;
     use candle_core::DType;
+
+    #[test]
+    fn the_contract_is_found_beside_or_above_the_adapter() {
+        let tmp = tempfile::tempdir().unwrap();
+        let adapter = tmp.path().join("run/adapter");
+        std::fs::create_dir_all(&adapter).unwrap();
+        assert_eq!(find_contract(&adapter), None);
+        std::fs::write(tmp.path().join("run/contract.json"), "{}").unwrap();
+        assert_eq!(
+            find_contract(&adapter),
+            Some(tmp.path().join("run/contract.json"))
+        );
+        std::fs::write(adapter.join("contract.json"), "{}").unwrap();
+        assert_eq!(find_contract(&adapter), Some(adapter.join("contract.json")));
+    }
 
     #[test]
     fn the_parallel_dropout_mask_is_the_sequential_draw() {

@@ -3,14 +3,14 @@
 //! with rsLoRA), written as an HF-layout checkpoint that litevla, export and transformers load.
 
 use super::hub;
-use super::lora::{LoraAdapter, WEIGHTS_FILE};
+use super::lora::{self, LoraAdapter, WEIGHTS_FILE};
 use super::{Idefics3Config, SmolVlm};
 use crate::action::contract::{ActionContract, CONTRACT_FILE};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use indicatif::ProgressBar;
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// The files besides the weights that make an HF checkpoint usable (config, tokenizer,
 /// processor, chat template, generation defaults); each is copied when the base has it.
@@ -28,10 +28,6 @@ pub(crate) const SIDE_FILES: &[&str] = &[
     "chat_template.json",
     "chat_template.jinja",
 ];
-
-/// Where the fine-tune writes the contract: `OUT/contract.json` beside `OUT/adapter/`, and
-/// `checkpoint-N/contract.json` inside a checkpoint folder (which is itself an adapter dir).
-const ADAPTER_CONTRACT: &str = "contract.json";
 
 #[derive(Debug, Clone)]
 pub struct MergeOptions {
@@ -60,14 +56,6 @@ pub struct MergeReport {
     pub copied: Vec<String>,
 }
 
-/// `contract.json` or `action_contract.json` in the adapter folder, else `contract.json` in
-/// its parent (the fine-tune's output folder).
-fn find_contract(adapter: &Path) -> Option<PathBuf> {
-    let here = [ADAPTER_CONTRACT, CONTRACT_FILE].map(|n| adapter.join(n));
-    let above = adapter.parent().map(|p| p.join(ADAPTER_CONTRACT));
-    here.into_iter().chain(above).find(|p| p.is_file())
-}
-
 /// `W + scale * B A`, computed in F32 whatever the stored dtype.
 fn merged_weight(w: &Tensor, a: &Tensor, b: &Tensor, scale: f64) -> candle_core::Result<Tensor> {
     w.to_dtype(DType::F32)? + (b.matmul(a)? * scale)?
@@ -83,18 +71,8 @@ fn failpoint(point: &str) {
 pub fn merge(opts: &MergeOptions, progress: &ProgressBar) -> Result<MergeReport> {
     let files = hub::resolve(&opts.base)?;
     let cfg = Idefics3Config::from_file(&files.config)?;
-    let contract_path = match (&opts.contract, find_contract(&opts.adapter)) {
-        (Some(p), _) => Some(p.clone()),
-        (None, found @ Some(_)) => found,
-        (None, None) if opts.no_contract => None,
-        (None, None) => {
-            return Err(Error::Invalid(format!(
-                "no action contract for adapter {}: none of {ADAPTER_CONTRACT} / {CONTRACT_FILE} \
-                 there or {ADAPTER_CONTRACT} in its parent; pass --contract FILE (or --no-contract)",
-                opts.adapter.display()
-            )))
-        }
-    };
+    let contract_path =
+        lora::contract_path(&opts.adapter, opts.contract.as_deref(), opts.no_contract)?;
     let contract = contract_path
         .as_ref()
         .map(|p| ActionContract::load_for_tokenizer(p, &files.tokenizer))
@@ -198,20 +176,5 @@ mod tests {
             m.to_vec2::<f32>().unwrap(),
             vec![vec![7.0, 2.0, -3.0], vec![5.5, 5.0, 4.5]]
         );
-    }
-
-    #[test]
-    fn the_contract_is_found_beside_or_above_the_adapter() {
-        let tmp = tempfile::tempdir().unwrap();
-        let adapter = tmp.path().join("run/adapter");
-        std::fs::create_dir_all(&adapter).unwrap();
-        assert_eq!(find_contract(&adapter), None);
-        std::fs::write(tmp.path().join("run/contract.json"), "{}").unwrap();
-        assert_eq!(
-            find_contract(&adapter),
-            Some(tmp.path().join("run/contract.json"))
-        );
-        std::fs::write(adapter.join("contract.json"), "{}").unwrap();
-        assert_eq!(find_contract(&adapter), Some(adapter.join("contract.json")));
     }
 }

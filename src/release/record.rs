@@ -89,6 +89,10 @@ pub struct ReleaseRecord {
     /// (sha256, calibration frames' digest); absent when there was none, or no manifest.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub imatrix: Option<crate::artifact::ImatrixRef>,
+    /// The LoRA adapter GGUF the candidate ran with (`--lora`): the verdict is for the three
+    /// files together, and covers neither the base alone nor another adapter.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lora: Option<FileDigest>,
 }
 
 impl ReleaseRecord {
@@ -143,12 +147,40 @@ impl ReleaseRecord {
         origin: &Path,
         text: &FileDigest,
         mmproj: &FileDigest,
+        lora: Option<&FileDigest>,
     ) -> Result<()> {
         self.ensure_pass(origin)?;
+        match (&self.lora, lora) {
+            (Some(want), None) => {
+                return Err(Error::Integrity {
+                    path: origin.display().to_string(),
+                    msg: format!(
+                        "judged the pair with the LoRA adapter {} (sha256 {}), not the base \
+                         alone: load it with --lora",
+                        want.path, want.sha256
+                    ),
+                })
+            }
+            (None, Some(got)) => {
+                return Err(Error::Integrity {
+                    path: got.path.clone(),
+                    msg: format!(
+                        "release record {} judged the pair without an adapter: it does not \
+                         cover this one",
+                        origin.display()
+                    ),
+                })
+            }
+            _ => {}
+        }
+        let adapter = self.lora.as_ref().zip(lora);
         for (what, want, got) in [
             ("text GGUF", &self.text, text),
             ("mmproj", &self.mmproj, mmproj),
-        ] {
+        ]
+        .into_iter()
+        .chain(adapter.map(|(w, g)| ("LoRA adapter", w, g)))
+        {
             if !want.same_bytes(got) {
                 return Err(Error::Integrity {
                     path: got.path.clone(),
@@ -211,6 +243,7 @@ pub(crate) mod tests {
                 candidate_refusals: 0,
             },
             imatrix: None,
+            lora: None,
         }
     }
 
@@ -294,18 +327,40 @@ pub(crate) mod tests {
         let r = sample();
         let origin = Path::new("release.json");
         let (t, m) = (r.text.clone(), r.mmproj.clone());
-        r.ensure_covers(origin, &t, &m).unwrap();
+        r.ensure_covers(origin, &t, &m, None).unwrap();
         let other = FileDigest {
             path: "/robot/m.gguf".into(),
             sha256: "00".into(),
             ..t.clone()
         };
-        let e = r.ensure_covers(origin, &other, &m).unwrap_err().to_string();
+        let e = r
+            .ensure_covers(origin, &other, &m, None)
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("/robot/m.gguf: not the text GGUF"), "{e}");
         let mut fail = r.clone();
         fail.verdict = Verdict::Fail;
         fail.failures = vec!["too much drift".into()];
-        let e = fail.ensure_covers(origin, &t, &m).unwrap_err().to_string();
+        let e = fail
+            .ensure_covers(origin, &t, &m, None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("FAIL (too much drift)"), "{e}");
+        // A record of base + adapter covers the three files together, and nothing less or else.
+        let lora = FileDigest {
+            path: "/robot/skill.gguf".into(),
+            ..t.clone()
+        };
+        let e = r.ensure_covers(origin, &t, &m, Some(&lora)).unwrap_err();
+        assert!(e.to_string().contains("without an adapter"), "{e}");
+        let mut with = r.clone();
+        with.lora = Some(lora.clone());
+        with.ensure_covers(origin, &t, &m, Some(&lora)).unwrap();
+        let e = with.ensure_covers(origin, &t, &m, None).unwrap_err();
+        assert!(e.to_string().contains("load it with --lora"), "{e}");
+        let e = with
+            .ensure_covers(origin, &t, &m, Some(&other))
+            .unwrap_err();
+        assert!(e.to_string().contains("not the LoRA adapter"), "{e}");
     }
 }

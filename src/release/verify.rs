@@ -12,6 +12,7 @@ pub struct Verified {
     pub record: ReleaseRecord,
     pub text: FileDigest,
     pub mmproj: FileDigest,
+    pub lora: Option<FileDigest>,
 }
 
 /// The record at `path`, its signature checked with `public_key` when one is given, and its
@@ -40,28 +41,38 @@ fn resolve(record: &Path, recorded: &str) -> PathBuf {
     as_recorded
 }
 
-/// Checks the record at `path` (see [`load_checked`]) and that `text` and `mmproj` (default:
-/// resolved from the record; an mmproj not given sits beside a given `text` under its
-/// recorded name) are the bytes it judged.
+/// Checks the record at `path` (see [`load_checked`]) and that `text`, `mmproj` and, for a
+/// record of a base + adapter, `lora` (default: resolved from the record; an mmproj or adapter
+/// not given sits beside a given `text` under its recorded name) are the bytes it judged.
 pub fn verify(
     path: &Path,
     text: Option<&Path>,
     mmproj: Option<&Path>,
+    lora: Option<&Path>,
     public_key: Option<&Path>,
 ) -> Result<Verified> {
     let record = load_checked(path, public_key)?;
     let text = text.map_or_else(|| resolve(path, &record.text.path), Path::to_path_buf);
-    let mmproj = match (mmproj, Path::new(&record.mmproj.path).file_name()) {
-        (Some(m), _) => m.to_path_buf(),
-        (None, Some(name)) if text.with_file_name(name).is_file() => text.with_file_name(name),
-        (None, _) => resolve(path, &record.mmproj.path),
+    let beside_text =
+        |given: Option<&Path>, recorded: &str| match (given, Path::new(recorded).file_name()) {
+            (Some(m), _) => m.to_path_buf(),
+            (None, Some(name)) if text.with_file_name(name).is_file() => text.with_file_name(name),
+            (None, _) => resolve(path, recorded),
+        };
+    let mmproj = beside_text(mmproj, &record.mmproj.path);
+    let lora = match (lora, &record.lora) {
+        (Some(l), _) => Some(l.to_path_buf()),
+        (None, Some(r)) => Some(beside_text(None, &r.path)),
+        (None, None) => None,
     };
     let (t, m) = (FileDigest::of(&text)?, FileDigest::of(&mmproj)?);
-    record.ensure_covers(path, &t, &m)?;
+    let l = lora.as_deref().map(FileDigest::of).transpose()?;
+    record.ensure_covers(path, &t, &m, l.as_ref())?;
     Ok(Verified {
         record,
         text: t,
         mmproj: m,
+        lora: l,
     })
 }
 
@@ -85,20 +96,22 @@ mod tests {
         r.mmproj.path = "export/mmproj-m-f16.gguf".into();
         let rec = d.join("release.json");
         r.save(&rec).unwrap();
-        verify(&rec, None, None, None).unwrap();
-        verify(&rec, Some(&t), None, None).unwrap();
+        verify(&rec, None, None, None, None).unwrap();
+        verify(&rec, Some(&t), None, None, None).unwrap();
         let other = d.join("other.gguf");
         std::fs::write(&other, b"texT").unwrap();
-        let e = verify(&rec, Some(&other), None, None)
+        let e = verify(&rec, Some(&other), None, None, None)
             .unwrap_err()
             .to_string();
         assert!(e.starts_with(&other.display().to_string()), "{e}");
         // A missing signature is refused when a key is given.
         let (k, p) = (d.join("k.pem"), d.join("k.pub.pem"));
         sign::keygen(&k, &p).unwrap();
-        let e = verify(&rec, None, None, Some(&p)).unwrap_err().to_string();
+        let e = verify(&rec, None, None, None, Some(&p))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("release.json.sig"), "{e}");
         sign::sign_file(&rec, &sign::load_signing_key(&k).unwrap()).unwrap();
-        verify(&rec, None, None, Some(&p)).unwrap();
+        verify(&rec, None, None, None, Some(&p)).unwrap();
     }
 }

@@ -49,7 +49,13 @@ fn warn_once(msg: String) {
 
 /// Checks the pair before llama.cpp reads it: a mismatch with its manifest or with the
 /// release record the gate asks for is an error naming the file.
-pub(crate) fn check_pair(text: &Path, mmproj: &Path, gate: &ReleaseGate) -> Result<()> {
+/// `lora` is the adapter applied over the text file, which the record must name too.
+pub(crate) fn check_pair(
+    text: &Path,
+    mmproj: &Path,
+    lora: Option<&Path>,
+    gate: &ReleaseGate,
+) -> Result<()> {
     let t0 = std::time::Instant::now();
     let digests = match Manifest::check_pair(text, mmproj)? {
         PairCheck::Matches {
@@ -107,7 +113,8 @@ pub(crate) fn check_pair(text: &Path, mmproj: &Path, gate: &ReleaseGate) -> Resu
         Some(d) => d,
         None => (FileDigest::of(text)?, FileDigest::of(mmproj)?),
     };
-    r.ensure_covers(&record, &t, &m)?;
+    let l = lora.map(FileDigest::of).transpose()?;
+    r.ensure_covers(&record, &t, &m, l.as_ref())?;
     tracing::info!("{} covers {} and {}", record.display(), t.path, m.path);
     Ok(())
 }

@@ -19,7 +19,10 @@ use std::time::{Duration, Instant};
 pub use crate::artifact::CONTRACT_KEY;
 use crate::llama_backend::init_backend;
 
+mod adapter;
 mod all_positions;
+use adapter::Adapter;
+pub use adapter::RuntimeLora;
 pub use all_positions::{EvalHook, Segment, TextEval};
 const CHAT_TEMPLATE_KEY: &str = "tokenizer.chat_template";
 
@@ -53,6 +56,30 @@ fn cstring(s: &str, what: &str) -> Result<CString> {
 
 fn cpath(p: &Path) -> Result<CString> {
     cstring(&p.to_string_lossy(), &p.display().to_string())
+}
+
+/// A metadata string through one of llama.cpp's `*_meta_val_str` readers (`read(key, buf,
+/// len)` returns the full length, or < 0 for an absent key), `None` when absent.
+fn read_meta_str(
+    key: &str,
+    read: impl Fn(*const c_char, *mut c_char, usize) -> i32,
+) -> Result<Option<String>> {
+    let k = cstring(key, key)?;
+    let mut buf = vec![0u8; 4096];
+    loop {
+        let n = read(k.as_ptr(), buf.as_mut_ptr() as *mut c_char, buf.len());
+        if n < 0 {
+            return Ok(None);
+        }
+        let n = n as usize;
+        if n < buf.len() {
+            buf.truncate(n);
+            return String::from_utf8(buf)
+                .map(Some)
+                .map_err(|_| Error::Invalid(format!("GGUF key {key} is not UTF-8")));
+        }
+        buf = vec![0u8; n + 1];
+    }
 }
 
 impl Context {
@@ -120,30 +147,10 @@ impl Model {
 
     /// A metadata string, `None` when the key is absent.
     fn meta(&self, key: &str) -> Result<Option<String>> {
-        let k = cstring(key, key)?;
-        let mut buf = vec![0u8; 4096];
-        loop {
-            // SAFETY: buf is writable for buf.len() bytes; the result is the full length.
-            let n = unsafe {
-                sys::llama_model_meta_val_str(
-                    self.0.as_ptr(),
-                    k.as_ptr(),
-                    buf.as_mut_ptr() as *mut c_char,
-                    buf.len(),
-                )
-            };
-            if n < 0 {
-                return Ok(None);
-            }
-            let n = n as usize;
-            if n < buf.len() {
-                buf.truncate(n);
-                return String::from_utf8(buf)
-                    .map(Some)
-                    .map_err(|_| Error::Invalid(format!("GGUF key {key} is not UTF-8")));
-            }
-            buf = vec![0u8; n + 1];
-        }
+        // SAFETY: the model is alive.
+        read_meta_str(key, |k, buf, len| unsafe {
+            sys::llama_model_meta_val_str(self.0.as_ptr(), k, buf, len)
+        })
     }
 
     fn vocab(&self) -> *const sys::llama_vocab {
@@ -177,14 +184,19 @@ impl Vocab for GgufVocab<'_> {
 
 /// The action contract a text GGUF carries, checked against its own vocabulary.
 fn gguf_contract(model: &Model, path: &Path) -> Result<Option<ActionContract>> {
-    let Some(json) = model.meta(CONTRACT_KEY)? else {
-        return Ok(None);
-    };
+    match model.meta(CONTRACT_KEY)? {
+        Some(json) => gguf_contract_json(model, &json, path).map(Some),
+        None => Ok(None),
+    }
+}
+
+/// A contract read from `path`'s `CONTRACT_KEY`, checked against `model`'s vocabulary.
+fn gguf_contract_json(model: &Model, json: &str, path: &Path) -> Result<ActionContract> {
     let origin = format!("{} ({CONTRACT_KEY})", path.display());
-    let c = ActionContract::from_json(&json, &origin)?;
+    let c = ActionContract::from_json(json, &origin)?;
     c.verify_vocab(&GgufVocab(model))
         .map_err(|e| Error::Contract(format!("{origin}: {e}")))?;
-    Ok(Some(c))
+    Ok(c)
 }
 
 /// One chunk of mtmd's layout of a prompt.
@@ -244,15 +256,26 @@ impl LlamaPolicy {
     ) -> Result<Self> {
         init_backend();
         let model = Model::load(text, opts)?;
-        let contract = gguf_contract(&model, text)?.ok_or_else(|| {
+        let adapter = match &opts.lora {
+            Some(l) => Some(Adapter::load(&model, l, text, mmproj)?),
+            None => None,
+        };
+        // An adapter's contract is the task it was trained for; the base's, if any, is not.
+        let (contract, origin) = match adapter.as_ref().and_then(|a| a.contract.clone()) {
+            Some(c) => (Some(c), opts.lora.as_ref().map(|l| l.path.as_path())),
+            None => (gguf_contract(&model, text)?, Some(text)),
+        };
+        let origin = origin.unwrap_or(text);
+        let contract = contract.ok_or_else(|| {
             Error::Contract(format!(
                 "{} has no {CONTRACT_KEY}: export it with an action contract \
-                 (`litevla export --contract FILE`)",
-                text.display()
+                 (`litevla export --contract FILE`, or `litevla export-adapter` beside the \
+                 fine-tune's contract.json)",
+                origin.display()
             ))
         })?;
         if let Some(want) = expected {
-            want.ensure_same(&contract, &text.display().to_string())?;
+            want.ensure_same(&contract, &origin.display().to_string())?;
         }
         let codec = contract.codec()?;
         let max_new_tokens =
@@ -266,6 +289,9 @@ impl LlamaPolicy {
         let threads = opts.threads() as i32;
         let n_batch = opts.n_ctx.min(2048);
         let ctx = Context::new(&model, text, opts, hook)?;
+        if let (Some(a), Some(l)) = (&adapter, &opts.lora) {
+            a.set_on(&ctx, &l.path)?;
+        }
         let mm = cpath(mmproj)?;
         if !mmproj.is_file() {
             return Err(Error::ModelNotFound(format!(

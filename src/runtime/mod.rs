@@ -9,7 +9,7 @@ pub mod text;
 
 pub use image_cache::ImageEmbeddingCache;
 pub use integrity::ReleaseGate;
-pub use llama::{LayoutChunk, LlamaPolicy};
+pub use llama::{LayoutChunk, LlamaPolicy, RuntimeLora};
 
 use crate::action::contract::CONTRACT_FILE;
 use crate::action::ActionContract;
@@ -21,9 +21,6 @@ use crate::policy::Policy;
 use crate::{Error, Result};
 use clap::ValueEnum;
 use std::path::{Path, PathBuf};
-
-/// Fine-tuning writes the contract it trained with beside the adapter under this name.
-pub const ADAPTER_CONTRACT_FILE: &str = "contract.json";
 
 /// How an engine runs. Everything but `n_ctx` and `max_new_tokens` applies to llama.cpp only.
 #[derive(Debug, Clone, PartialEq)]
@@ -51,6 +48,8 @@ pub struct EngineOptions {
     /// so each frame is encoded once per distinct mmproj across them (the sensitivity sweep);
     /// `None`: encode every frame.
     pub image_embeddings: Option<ImageEmbeddingCache>,
+    /// A LoRA adapter GGUF (`litevla export-adapter`) applied over the text weights.
+    pub lora: Option<RuntimeLora>,
 }
 
 impl Default for EngineOptions {
@@ -65,6 +64,7 @@ impl Default for EngineOptions {
             f32_kv_cache: false,
             reuse_tile_embedding: true,
             image_embeddings: None,
+            lora: None,
         }
     }
 }
@@ -174,6 +174,16 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
         .as_deref()
         .map(ActionContract::load)
         .transpose()?;
+    if spec.engine.lora.is_some() && !spec.is_gguf() {
+        return Err(Error::Usage {
+            flag: "--lora".into(),
+            msg: format!(
+                "{} is not a GGUF: llama.cpp applies an adapter GGUF over a text GGUF; for a \
+                 checkpoint, pass the PEFT folder as --adapter",
+                spec.model
+            ),
+        });
+    }
     if spec.is_gguf() {
         if let Some(a) = &spec.adapter {
             return Err(Error::Invalid(format!(
@@ -182,7 +192,8 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
             )));
         }
         let (text, mmproj) = (Path::new(&spec.model), spec.mmproj_path()?);
-        integrity::check_pair(text, &mmproj, &spec.release)?;
+        let lora = spec.engine.lora.as_ref().map(|l| l.path.as_path());
+        integrity::check_pair(text, &mmproj, lora, &spec.release)?;
         let policy = LlamaPolicy::open(text, &mmproj, expected.as_ref(), &spec.engine)?;
         return Ok(Box::new(policy));
     }
@@ -227,7 +238,7 @@ fn default_contract(
 ) -> Result<ActionContract> {
     let found: Vec<PathBuf> = [
         Some(checkpoint.join(CONTRACT_FILE)),
-        adapter.map(|a| a.join(ADAPTER_CONTRACT_FILE)),
+        adapter.and_then(crate::model::lora::find_contract),
     ]
     .into_iter()
     .flatten()
@@ -243,7 +254,8 @@ fn default_contract(
     loaded.pop().map(|(_, c)| c).ok_or_else(|| {
         Error::Contract(format!(
             "no action contract for {model}: pass --contract FILE, or put {CONTRACT_FILE} in the \
-             checkpoint (or {ADAPTER_CONTRACT_FILE} beside the adapter)"
+             checkpoint (or {} beside the adapter)",
+            crate::model::lora::ADAPTER_CONTRACT_FILE
         ))
     })
 }

@@ -8,6 +8,7 @@ use super::checkpoint::{
 use super::optim::AdamW;
 use super::recipe::Recipe;
 use crate::action::{Action, ActionCodec, ActionContract, DIMS};
+use crate::artifact::{QuantizedBase, QUANTIZED_BASE_FILE};
 use crate::data::{ActionStats, Dataset, Split};
 use crate::model::generate::greedy_among;
 use crate::model::lora::LoraAdapter;
@@ -261,6 +262,11 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
         None => run_eval()?,
     };
     adapter.save(&out.join("adapter"))?;
+    // An adapter trained over a dequantized pair applies to that pair only: it carries the
+    // pair's record, which export-adapter writes into the adapter GGUF for the runtime to check.
+    if let Some(base) = QuantizedBase::in_dir(&lm.files.dir)? {
+        base.save(&out.join("adapter").join(QUANTIZED_BASE_FILE))?;
+    }
     write_run_report(out, &state.losses, run_page(&eval, state.step))?;
     Ok(RunSummary {
         output: out.clone(),

@@ -59,6 +59,13 @@ pub fn release_record(report: &Report, specs: &Specs, judged: &Judged) -> Result
         failures: report.verdict.failures.clone(),
         text: FileDigest::of(text)?,
         mmproj: FileDigest::of(&specs.candidate.mmproj_path()?)?,
+        lora: specs
+            .candidate
+            .engine
+            .lora
+            .as_ref()
+            .map(|l| FileDigest::of(&l.path))
+            .transpose()?,
         contract_sha256,
         thresholds: serde_json::to_value(&report.thresholds).expect("thresholds serialize"),
         data: DataRef {

@@ -244,6 +244,7 @@ impl<'a> Judge<'a> {
         crate::runtime::integrity::check_pair(
             &opts.f32_text,
             &opts.f32_mmproj,
+            None,
             &ReleaseGate::default(),
         )?;
         let mut judge = Judge {
