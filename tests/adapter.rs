@@ -184,10 +184,36 @@ fn routes() -> &'static Routes {
             p(&r.path("exp/tb-q4_k_m.gguf")).into(),
         ]);
         expect(&q, 0);
+        // A second skill on the same base file: another seed, text projections only.
+        let mut q2 = vec!["fine-tune".to_string()];
+        q2.extend(sets("runq2"));
+        q2.extend(["--set".into(), "seed=1".into()]);
+        q2.extend([
+            "--quantized-base".into(),
+            p(&r.path("exp/tb-q4_k_m.gguf")).into(),
+        ]);
+        expect(&q2, 0);
         let mut f = vec!["fine-tune".to_string()];
         f.extend(sets("runf"));
         expect(&f, 0);
-        for (run, base) in [("runq", "tb-q4_k_m.gguf"), ("runf", "tb-f32.gguf")] {
+        // The plain route's FP32 merged model, to report the adapter route against.
+        expect(
+            &[
+                "merge",
+                "--base",
+                p(&r.path("tiny")),
+                "--adapter",
+                p(&r.path("runf/adapter")),
+                "--out",
+                p(&r.path("mergedf")),
+            ],
+            0,
+        );
+        for (run, base) in [
+            ("runq", "tb-q4_k_m.gguf"),
+            ("runq2", "tb-q4_k_m.gguf"),
+            ("runf", "tb-f32.gguf"),
+        ] {
             expect(
                 &[
                     "export-adapter",
@@ -210,34 +236,33 @@ fn routes() -> &'static Routes {
 fn validate(
     (reference, adapter): (&Path, &Path),
     (candidate, lora, scale): (&Path, &Path, &str),
-    out: &Path,
+    (out, extra): (&Path, &[&str]),
     code: i32,
 ) -> Value {
     let r = routes();
-    expect(
-        &[
-            "validate",
-            "--reference",
-            p(reference),
-            "--reference-adapter",
-            p(adapter),
-            "--candidate",
-            p(candidate),
-            "--lora",
-            p(lora),
-            "--lora-scale",
-            scale,
-            "--data",
-            p(&r.path("data")),
-            "--max-disagreement",
-            "1",
-            "--out",
-            p(out),
-            "--threads",
-            "2",
-        ],
-        code,
-    );
+    let mut args = vec![
+        "validate",
+        "--reference",
+        p(reference),
+        "--reference-adapter",
+        p(adapter),
+        "--candidate",
+        p(candidate),
+        "--lora",
+        p(lora),
+        "--lora-scale",
+        scale,
+        "--data",
+        p(&r.path("data")),
+        "--max-disagreement",
+        "1",
+        "--out",
+        p(out),
+        "--threads",
+        "2",
+    ];
+    args.extend(extra);
+    expect(&args, code);
     json(&out.join("report.json"))
 }
 
@@ -247,7 +272,10 @@ fn llama_cpp_with_the_adapter_computes_what_candle_does_on_the_dequantized_base(
     let q = validate(
         (&r.path("runq/quantized-base"), &r.path("runq/adapter")),
         (&r.path("exp/tb-q4_k_m.gguf"), &r.path("runq.gguf"), "1"),
-        &r.path("val-q"),
+        (
+            &r.path("val-q"),
+            &["--reference-fp32", p(&r.path("mergedf"))],
+        ),
         0,
     );
     let frames = q["frames"].as_u64().unwrap();
@@ -257,11 +285,15 @@ fn llama_cpp_with_the_adapter_computes_what_candle_does_on_the_dequantized_base(
         agreement >= 0.99,
         "Q4_K_M base + adapter vs candle on its dequantized weights: {agreement} over {frames} frames"
     );
+    // Reported against the full-precision policy of the other route too, not judged.
+    let fp = &q["full_precision"];
+    assert_eq!(fp["frames"].as_u64(), Some(frames), "{fp}");
+    assert!(fp["token_agreement"].as_f64().unwrap() < 1.0, "{fp}");
     // The adapter is what makes the answers: at scale 0 the base alone answers otherwise.
     let off = validate(
         (&r.path("runq/quantized-base"), &r.path("runq/adapter")),
         (&r.path("exp/tb-q4_k_m.gguf"), &r.path("runq.gguf"), "0"),
-        &r.path("val-off"),
+        (&r.path("val-off"), &[]),
         1,
     );
     let without = off["drift"]["token_agreement"].as_f64().unwrap();
@@ -269,7 +301,7 @@ fn llama_cpp_with_the_adapter_computes_what_candle_does_on_the_dequantized_base(
     let f = validate(
         (&r.path("tiny"), &r.path("runf/adapter")),
         (&r.path("exp/tb-f32.gguf"), &r.path("runf.gguf"), "1"),
-        &r.path("val-f"),
+        (&r.path("val-f"), &[]),
         0,
     );
     assert_eq!(
@@ -367,6 +399,17 @@ fn the_quantized_base_route_records_and_checks_its_base() {
         2,
     );
     assert!(err.contains(p(&lora)) && err.contains("differs"), "{err}");
-    // And with its own base it runs.
+    // And with its own base it runs, as does a second adapter bound to the same base file.
     expect(&bench(&lora, "exp/tb-q4_k_m.gguf", &[]), 0);
+    expect(&bench(&r.path("runq2.gguf"), "exp/tb-q4_k_m.gguf", &[]), 0);
+    let base_key = |f: &str| {
+        let mut file = std::fs::File::open(r.path(f)).unwrap();
+        let c = candle_core::quantized::gguf_file::Content::read(&mut file).unwrap();
+        c.metadata[litevla::artifact::ADAPTER_BASE_KEY]
+            .to_string()
+            .unwrap()
+            .clone()
+    };
+    assert_eq!(base_key("runq.gguf"), base_key("runq2.gguf"));
+    assert_ne!(sha256(&r.path("runq.gguf")), sha256(&r.path("runq2.gguf")));
 }

@@ -1,7 +1,8 @@
 //! Arbitrary bytes as the three files `litevla verify` and `run --release` read from outside:
 //! a release record (`release.json`), a public key PEM, and a signature (`release.json.sig`).
-//! A record that loads must load again from its canonical bytes, cover its own files exactly
-//! when its verdict is a pass, and a signature never verifies over bytes it was not made for.
+//! A record that loads must load again from its canonical bytes, cover its own files (and its
+//! adapter, when it names one) exactly when its verdict is a pass, and a signature never
+//! verifies over bytes it was not made for.
 #![no_main]
 
 use ed25519_dalek::{Signer, SigningKey, VerifyingKey};
@@ -19,7 +20,7 @@ fuzz_target!(|data: &[u8]| {
         let back = ReleaseRecord::from_json_slice(json.as_bytes(), "round trip")
             .expect("canonical bytes load");
         assert_eq!(back.to_json(), json, "canonical bytes are a fixed point");
-        let covers = r.ensure_covers(origin, &r.text, &r.mmproj);
+        let covers = r.ensure_covers(origin, &r.text, &r.mmproj, r.lora.as_ref());
         assert_eq!(covers.is_ok(), r.verdict == Verdict::Pass);
     }
     if let Ok(pem) = std::str::from_utf8(data) {

@@ -23,6 +23,11 @@ pub struct ValidateArgs {
     /// A PEFT adapter applied to the reference checkpoint.
     #[arg(long)]
     pub reference_adapter: Option<PathBuf>,
+    /// Also report the candidate against this full-precision model (the paper route's FP32
+    /// merged checkpoint), when the reference is another: e.g. a quantized-base adapter judged
+    /// against its dequantized base, and shown against FP32. Not judged.
+    #[arg(long, value_name = "CKPT")]
+    pub reference_fp32: Option<String>,
     /// The candidate: an exported text GGUF (or any policy `--reference` accepts).
     #[arg(long, required_unless_present = "sensitivity")]
     pub candidate: Option<String>,
@@ -238,6 +243,7 @@ fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyh
         reference: spec(a.reference.clone(), a.reference_adapter.clone(), None),
         candidate,
         f32_gguf,
+        fp32: a.reference_fp32.clone().map(|m| spec(m, None, None)),
     };
     let (frames, bar) = frames_and_bar(
         a,
@@ -297,6 +303,13 @@ fn print_summary(r: &Report, out: &Path) {
             "  stages: conversion agreement {:.2} %, quantization agreement {:.2} %",
             100.0 * c.token_agreement,
             100.0 * q.token_agreement
+        );
+    }
+    if let Some(f) = &r.full_precision {
+        println!(
+            "  against full precision ({}): token agreement {:.2} %",
+            f.a,
+            100.0 * f.token_agreement
         );
     }
     for q in &r.quality {

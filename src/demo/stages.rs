@@ -252,6 +252,7 @@ impl Judging {
                             model: f32_text.display().to_string(),
                             ..Default::default()
                         }),
+                        fp32: None,
                     };
                     let vbar = multi.add(crate::progress::bar(
                         self.frames.len() as u64,

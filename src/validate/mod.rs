@@ -334,6 +334,10 @@ pub struct Report {
     /// (quantization error).
     pub conversion: Option<Drift>,
     pub quantization: Option<Drift>,
+    /// The candidate against the paper route's FP32 merged model (`--reference-fp32`), when the
+    /// gate's reference is another (a dequantized base + adapter): how far from full precision.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub full_precision: Option<Drift>,
     /// Each policy against the demonstrations.
     pub quality: Vec<Quality>,
     pub worst: Vec<WorstFrame>,
@@ -364,6 +368,7 @@ impl Report {
             drift: Drift::default(),
             conversion: None,
             quantization: None,
+            full_precision: None,
             quality: Vec::new(),
             worst: Vec::new(),
             verdict: Verdict {
@@ -399,6 +404,8 @@ pub struct Specs {
     pub candidate: PolicySpec,
     /// The F32 GGUF of the same model, for stage attribution.
     pub f32_gguf: Option<PolicySpec>,
+    /// A full-precision model to report the candidate against too (not judged).
+    pub fp32: Option<PolicySpec>,
 }
 
 /// The reference's and the candidate's decisions, frame by frame.
@@ -423,23 +430,20 @@ pub fn validate(
 ) -> Result<(Report, Pair)> {
     let (reference, contract) = open_checked(&specs.reference, None)?;
     let mut policies = vec![reference];
-    for s in std::iter::once(&specs.candidate).chain(&specs.f32_gguf) {
-        policies.push(open_checked(s, Some(&contract))?.0);
-    }
-    let names: Vec<&str> = [&specs.reference, &specs.candidate]
+    let all: Vec<&PolicySpec> = [&specs.reference, &specs.candidate]
         .into_iter()
         .chain(&specs.f32_gguf)
-        .map(|s| s.model.as_str())
+        .chain(&specs.fp32)
         .collect();
+    for s in &all[1..] {
+        policies.push(open_checked(s, Some(&contract))?.0);
+    }
+    let names: Vec<&str> = all.iter().map(|s| s.model.as_str()).collect();
     let codec = contract.codec()?;
     let codec = codec.as_ref();
     let (rn, cn) = (names[0].to_string(), names[1].to_string());
-    let fname = names.get(2).map(|s| s.to_string());
-    let keys: Vec<String> = [&specs.reference, &specs.candidate]
-        .into_iter()
-        .chain(&specs.f32_gguf)
-        .map(|s| format!("{s:?}"))
-        .collect();
+    let fname = specs.f32_gguf.as_ref().map(|s| s.model.clone());
+    let keys: Vec<String> = all.iter().map(|s| format!("{s:?}")).collect();
     let known = |k: &String| answers.get(k).is_some_and(|d| d.len() == frames.len());
     let (mut list, run): (Vec<(&str, &mut dyn Policy)>, Vec<&String>) = names
         .iter()
@@ -459,7 +463,7 @@ pub fn validate(
         quality(&cn, c, frames, codec),
     ];
     let (conversion, quantization) = match (&fname, decisions.get(2)) {
-        (Some(f), Some(fd)) => {
+        (Some(f), Some(fd)) if specs.f32_gguf.is_some() => {
             quality_rows.push(quality(f, fd, frames, codec));
             (
                 Some(drift((&rn, r), (f, fd), codec)),
@@ -468,6 +472,11 @@ pub fn validate(
         }
         _ => (None, None),
     };
+    let full_precision = specs.fp32.as_ref().map(|fp| {
+        let fd = decisions.last().expect("the fp32 model's decisions");
+        quality_rows.push(quality(&fp.model, fd, frames, codec));
+        drift((&fp.model, fd), (&cn, c), codec)
+    });
     let verdict = verdict(&d, &quality_rows[0], &quality_rows[1], thresholds);
     let report = Report {
         tool_version: env!("CARGO_PKG_VERSION").into(),
@@ -481,6 +490,7 @@ pub fn validate(
         drift: d,
         conversion,
         quantization,
+        full_precision,
         quality: quality_rows,
         worst: worst_frames(r, c, frames, codec, 8),
         verdict,

@@ -68,6 +68,11 @@ pub fn write_report(
         page.text("Quantization (the candidate against the F32 GGUF):");
         drift_html(&mut page, q);
     }
+    if let Some(f) = &report.full_precision {
+        page.section("Against full precision");
+        page.text("The candidate against the FP32 merged model (reported, not judged):");
+        drift_html(&mut page, f);
+    }
     page.section("Against the demonstrations");
     let rows: Vec<Vec<String>> = report
         .quality
@@ -338,6 +343,12 @@ fn markdown(r: &Report) -> String {
         drift_table(&mut out, c);
         out.push_str("Quantization:\n\n");
         drift_table(&mut out, q);
+    }
+    if let Some(f) = &r.full_precision {
+        out.push_str(
+            "## Against full precision\n\nThe candidate against the FP32 merged model (reported, not judged):\n\n",
+        );
+        drift_table(&mut out, f);
     }
     out.push_str("## Against the demonstrations\n\n| policy | action accuracy | token accuracy | MAE linear_x (m/s) | MAE angular_z (rad/s) | refusals |\n|---|---|---|---|---|---|\n");
     for q in &r.quality {
