@@ -239,7 +239,7 @@ fn validate(
     (out, extra): (&Path, &[&str]),
     code: i32,
 ) -> Value {
-    let r = routes();
+    let data = routes().path("data");
     let mut args = vec![
         "validate",
         "--reference",
@@ -253,7 +253,7 @@ fn validate(
         "--lora-scale",
         scale,
         "--data",
-        p(&r.path("data")),
+        p(&data),
         "--max-disagreement",
         "1",
         "--out",
