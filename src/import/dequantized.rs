@@ -4,7 +4,7 @@
 //! rotate-half order). A LoRA trained over it learns the correction on top of the rounded
 //! weights, not the full-precision ones it would be merged into on the paper's route.
 //!
-//! Config, tokenizer, processor and contract files are copied from the checkpoint the pair was
+//! Config, tokenizer and processor files are copied from the checkpoint the pair was
 //! exported from; the export manifest, when beside the text file, must name that checkpoint's
 //! weights. The folder carries [`QuantizedBase`], which the trainer copies into its adapter.
 
@@ -17,7 +17,8 @@ use candle_core::{Device, Tensor};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-/// The checkpoint files that are not weights, copied as they are.
+/// The checkpoint files that are not weights, copied as they are. Not its action contract:
+/// the adapter trained here brings its own, and two would have to agree at load.
 const COPIED: &[&str] = &[
     "config.json",
     "generation_config.json",
@@ -27,7 +28,6 @@ const COPIED: &[&str] = &[
     "preprocessor_config.json",
     "processor_config.json",
     "chat_template.json",
-    crate::action::contract::CONTRACT_FILE,
 ];
 
 /// Writes the dequantized checkpoint of `base` (the checkpoint `text` + `mmproj` were exported
