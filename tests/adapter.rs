@@ -175,24 +175,20 @@ fn routes() -> &'static Routes {
             }
             v
         };
-        let mut q = vec!["fine-tune".to_string()];
-        q.extend(sets("runq"));
+        let over_q4 = |out: &str, extra: &str| {
+            let mut v = vec!["fine-tune".to_string()];
+            v.extend(sets(out));
+            v.extend(["--set".into(), extra.into()]);
+            v.extend([
+                "--quantized-base".into(),
+                p(&r.path("exp/tb-q4_k_m.gguf")).into(),
+            ]);
+            expect(&v, 0);
+        };
         // The steering recipe's targets: llama.cpp adapts the output head too.
-        q.extend(["--set".into(), r#"lora.targets=["text", "lm_head"]"#.into()]);
-        q.extend([
-            "--quantized-base".into(),
-            p(&r.path("exp/tb-q4_k_m.gguf")).into(),
-        ]);
-        expect(&q, 0);
+        over_q4("runq", r#"lora.targets=["text", "lm_head"]"#);
         // A second skill on the same base file: another seed, text projections only.
-        let mut q2 = vec!["fine-tune".to_string()];
-        q2.extend(sets("runq2"));
-        q2.extend(["--set".into(), "seed=1".into()]);
-        q2.extend([
-            "--quantized-base".into(),
-            p(&r.path("exp/tb-q4_k_m.gguf")).into(),
-        ]);
-        expect(&q2, 0);
+        over_q4("runq2", "seed=1");
         let mut f = vec!["fine-tune".to_string()];
         f.extend(sets("runf"));
         expect(&f, 0);

@@ -203,18 +203,8 @@ pub fn export(opts: &ExportOptions, progress: &ProgressBar) -> Result<ExportRepo
         .map(|p| ActionContract::load_for_tokenizer(p, &files.tokenizer))
         .transpose()?;
 
-    // SAFETY: read-only maps; litevla never writes a checkpoint in place.
-    let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files.weights) }
-        .map_err(|e| Error::Weights {
-            path: files.weights[0].display().to_string(),
-            msg: e.to_string(),
-        })?;
-    let mut hf_names: Vec<(String, Vec<usize>)> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, v)| (n, v.shape().to_vec()))
-        .collect();
-    hf_names.sort();
+    let st = files.mmap_weights()?;
+    let hf_names = hub::CheckpointFiles::tensor_shapes(&st);
     let weights_path = files.weights[0].display().to_string();
     let mut text_plan = Vec::new();
     let mut mm_plan = Vec::new();

@@ -49,12 +49,7 @@ pub fn dequantized_base(
     check_exported_from(text, &files)?;
 
     let st = files.mmap_weights()?;
-    let mut names: Vec<(String, Vec<usize>)> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, v)| (n, v.shape().to_vec()))
-        .collect();
-    names.sort();
+    let names = hub::CheckpointFiles::tensor_shapes(&st);
     let mut text_file = GgufFile::open(text)?;
     let mut mm_file = GgufFile::open(mmproj)?;
     let mut text_types = BTreeMap::new();

@@ -28,6 +28,19 @@ impl CheckpointFiles {
             .join(", ")
     }
 
+    /// Every tensor's name and shape, sorted by name (the order export and import walk).
+    pub fn tensor_shapes(
+        st: &candle_core::safetensors::MmapedSafetensors,
+    ) -> Vec<(String, Vec<usize>)> {
+        let mut v: Vec<(String, Vec<usize>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.shape().to_vec()))
+            .collect();
+        v.sort();
+        v
+    }
+
     /// Every weight file memory-mapped, read-only.
     pub fn mmap_weights(&self) -> crate::Result<candle_core::safetensors::MmapedSafetensors> {
         // SAFETY: read-only maps; litevla never writes a checkpoint in place (writes go to a
