@@ -3,8 +3,8 @@
 
 use super::policy_args::PolicyArgs;
 use crate::runtime::bench::{
-    histogram_svg, measure, transformers_peer, MtmdCliPeer, PeerRuns, PeerStages, PeerWork, Report,
-    RunInfo, Sample,
+    histogram_svg, measure, measure_alternating, transformers_peer, MtmdCliPeer, PeerRuns,
+    PeerWork, Report, RunInfo,
 };
 use crate::runtime::{open_policy, PolicySpec};
 use anyhow::{bail, Context, Result};
@@ -102,45 +102,6 @@ fn progress_bar(what: &'static str) -> ProgressBar {
         )
 }
 
-/// `a` and `b` measured in four blocks of a quarter of the runs each, A B B A, after each's
-/// warmup: both see the same drift of a shared machine.
-fn measure_abba(
-    (a, b): (
-        &mut dyn crate::policy::Policy,
-        &mut dyn crate::policy::Policy,
-    ),
-    frames: &[PathBuf],
-    instruction: &str,
-    (warmup, runs): (usize, usize),
-    pb: &ProgressBar,
-) -> Result<(Vec<Sample>, Vec<Sample>)> {
-    let quarter = runs.div_ceil(4).max(1);
-    let hidden = ProgressBar::hidden();
-    let (mut sa, mut sb) = (Vec::new(), Vec::new());
-    pb.set_length(4 * quarter as u64);
-    for (block, first) in [(0, true), (1, true), (2, false), (3, false)] {
-        let w = if first { warmup } else { 0 };
-        let (policy, out): (&mut dyn crate::policy::Policy, _) = match block {
-            0 | 3 => (&mut *a, &mut sa),
-            _ => (&mut *b, &mut sb),
-        };
-        out.extend(measure(policy, frames, instruction, w, quarter, &hidden)?);
-        pb.inc(quarter as u64);
-    }
-    Ok((sa, sb))
-}
-
-/// A sample's split in the peer table's terms (one encode per frame in-process).
-fn sample_stages(s: &Sample) -> PeerStages {
-    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
-    PeerStages {
-        encode_ms: ms(s.timings.encode),
-        encode_chunks: 1,
-        prefill_ms: ms(s.timings.prefill),
-        decode_ms_per_token: (s.tokens > 1).then(|| ms(s.timings.decode) / (s.tokens - 1) as f64),
-    }
-}
-
 /// The checkpoint the GGUF was exported from, per the manifest export wrote beside it.
 fn manifest_source(text: &Path) -> Option<String> {
     Some(crate::artifact::Manifest::beside(text).ok()??.1.source)
@@ -188,7 +149,7 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
             None,
         ),
         Some(mut other) => {
-            let (a_s, b_s) = measure_abba(
+            let (a_s, b_s) = measure_alternating(
                 (policy.as_mut(), other.as_mut()),
                 frames,
                 &a.instruction,
@@ -219,11 +180,7 @@ fn bench(a: &BenchArgs, frames: &[PathBuf]) -> Result<ExitCode> {
     };
     let mut report = Report::new(info, &samples)?;
     if let (Some(v), Some(m)) = (&versus_samples, &a.versus) {
-        let peer = PeerRuns {
-            runs_ms: v.iter().map(|s| s.total.as_secs_f64() * 1e3).collect(),
-            stages: v.iter().map(sample_stages).collect(),
-            build: None,
-        };
+        let peer = PeerRuns::of_samples(v);
         let note = "same process and frames, A B B A blocks; ours / it per stage".to_string();
         report.add_peer(&format!("--versus {m}"), peer, note);
     }

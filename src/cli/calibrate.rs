@@ -75,6 +75,14 @@ fn export_f32(model: &Path, dir: &Path, threads: Option<usize>) -> anyhow::Resul
 }
 
 pub fn run(a: CalibrateArgs) -> anyhow::Result<ExitCode> {
+    // The matrix weighs the rounding of the base's own weights; an adapter is never rounded.
+    if a.engine.lora.is_some() {
+        return Err(crate::Error::Usage {
+            flag: "--lora".into(),
+            msg: "calibrate collects the F32 model's own activations; it applies no adapter".into(),
+        }
+        .into());
+    }
     let engine = a.engine.options();
     let staging = a.model.is_dir().then(|| {
         let mut s = a.out.clone().into_os_string();

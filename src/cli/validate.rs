@@ -43,7 +43,7 @@ pub struct ValidateArgs {
     /// Quantize one tensor at a time (the rest F32), rank the tensors by the drift each
     /// causes, and write the `--tensor-type` overrides that bring a Q4_K_M export under the
     /// thresholds at the smallest size (overrides.txt, sensitivity.md/json, the GGUF pair).
-    #[arg(long, conflicts_with = "candidate")]
+    #[arg(long, conflicts_with_all = ["candidate", "lora"])]
     pub sensitivity: bool,
     /// With `--sensitivity`: the type of every tensor in the sweep and in the base the
     /// promotions start from (q2_k, q4_k, ...); default: its type in llama.cpp's Q4_K_M mix.
@@ -222,9 +222,10 @@ fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyh
         .transpose()?;
     // `--lora` is the candidate's: the reference is what it was trained to compute (candle on
     // the dequantized base + the PEFT adapter), and an F32 file of the base is another model.
+    let candidate_engine = a.engine.options();
     let engine = EngineOptions {
         lora: None,
-        ..a.engine.options()
+        ..candidate_engine.clone()
     };
     let spec = |model: String, adapter: Option<PathBuf>, mmproj: Option<PathBuf>| PolicySpec {
         model,
@@ -234,7 +235,7 @@ fn gate(a: &ValidateArgs, candidate: &str, t: &Thresholds, split: Split) -> anyh
         ..Default::default()
     };
     let mut candidate = spec(candidate.to_string(), None, a.mmproj.clone());
-    candidate.engine.lora = a.engine.options().lora;
+    candidate.engine = candidate_engine;
     let f32_gguf = match candidate.engine.lora {
         None => f32_path(a).map(|p| spec(p.display().to_string(), None, None)),
         Some(_) => None,

@@ -243,6 +243,52 @@ pub fn measure(
     Ok(out)
 }
 
+/// `a` and `b` measured in four blocks of a quarter of `runs` each, A B B A, each after its
+/// warmup: both see the same drift of a shared machine.
+pub fn measure_alternating(
+    (a, b): (&mut dyn Policy, &mut dyn Policy),
+    frames: &[PathBuf],
+    instruction: &str,
+    (warmup, runs): (usize, usize),
+    progress: &ProgressBar,
+) -> Result<(Vec<Sample>, Vec<Sample>)> {
+    let quarter = runs.div_ceil(4).max(1);
+    let hidden = ProgressBar::hidden();
+    let (mut sa, mut sb) = (Vec::new(), Vec::new());
+    progress.set_length(4 * quarter as u64);
+    for block in 0..4 {
+        let w = if block < 2 { warmup } else { 0 };
+        let (policy, out): (&mut dyn Policy, _) = match block {
+            0 | 3 => (&mut *a, &mut sa),
+            _ => (&mut *b, &mut sb),
+        };
+        out.extend(measure(policy, frames, instruction, w, quarter, &hidden)?);
+        progress.inc(quarter as u64);
+    }
+    Ok((sa, sb))
+}
+
+impl PeerRuns {
+    /// A policy measured in this process, as a peer: its runs and their stage split (one
+    /// encode per frame).
+    pub fn of_samples(samples: &[Sample]) -> Self {
+        Self {
+            runs_ms: samples.iter().map(|s| ms(s.total)).collect(),
+            stages: samples
+                .iter()
+                .map(|s| PeerStages {
+                    encode_ms: ms(s.timings.encode),
+                    encode_chunks: 1,
+                    prefill_ms: ms(s.timings.prefill),
+                    decode_ms_per_token: (s.tokens > 1)
+                        .then(|| ms(s.timings.decode) / (s.tokens - 1) as f64),
+                })
+                .collect(),
+            build: None,
+        }
+    }
+}
+
 impl Report {
     pub fn new(info: RunInfo, samples: &[Sample]) -> Result<Self> {
         let runs_ms: Vec<f64> = samples.iter().map(|s| ms(s.total)).collect();

@@ -2,7 +2,7 @@
 //! (always, when there is one) and against a release record (`--release FILE`, or
 //! `--require-release`: the record beside the text file). See docs/runtime.md.
 
-use crate::artifact::{FileDigest, Manifest, PairCheck};
+use crate::artifact::{FileDigest, Manifest, PairCheck, ADAPTER_BASE_KEY, ADAPTER_MMPROJ_KEY};
 use crate::release::verify::load_checked;
 use crate::release::RELEASE_FILE;
 use crate::{Error, Result};
@@ -47,9 +47,10 @@ fn warn_once(msg: String) {
     }
 }
 
-/// Checks the pair before llama.cpp reads it: a mismatch with its manifest or with the
-/// release record the gate asks for is an error naming the file.
-/// `lora` is the adapter applied over the text file, which the record must name too.
+/// Checks the pair, and `lora`, the adapter applied over its text file, before llama.cpp reads
+/// them: a mismatch with the export manifest, with the base the adapter was trained over, or
+/// with the release record the gate asks for (which must name the adapter too) is an error
+/// naming the file. Each file is hashed once for all three checks.
 pub(crate) fn check_pair(
     text: &Path,
     mmproj: &Path,
@@ -57,7 +58,7 @@ pub(crate) fn check_pair(
     gate: &ReleaseGate,
 ) -> Result<()> {
     let t0 = std::time::Instant::now();
-    let digests = match Manifest::check_pair(text, mmproj)? {
+    let mut digests = match Manifest::check_pair(text, mmproj)? {
         PairCheck::Matches {
             manifest,
             text,
@@ -95,6 +96,9 @@ pub(crate) fn check_pair(
             None
         }
     };
+    if let Some(l) = lora {
+        check_binding(l, text, mmproj, &mut digests)?;
+    }
     let record = match (&gate.record, gate.require) {
         (Some(r), _) => r.clone(),
         (None, true) => release_beside(text).ok_or_else(|| Error::Integrity {
@@ -109,12 +113,67 @@ pub(crate) fn check_pair(
         (None, false) => return Ok(()),
     };
     let r = load_checked(&record, gate.public_key.as_deref())?;
-    let (t, m) = match digests {
-        Some(d) => d,
-        None => (FileDigest::of(text)?, FileDigest::of(mmproj)?),
-    };
+    let (t, m) = pair_digests(&mut digests, text, mmproj)?.clone();
     let l = lora.map(FileDigest::of).transpose()?;
     r.ensure_covers(&record, &t, &m, l.as_ref())?;
     tracing::info!("{} covers {} and {}", record.display(), t.path, m.path);
+    Ok(())
+}
+
+/// The pair's digests, hashed now unless an earlier check already did.
+fn pair_digests<'a>(
+    known: &'a mut Option<(FileDigest, FileDigest)>,
+    text: &Path,
+    mmproj: &Path,
+) -> Result<&'a (FileDigest, FileDigest)> {
+    if known.is_none() {
+        *known = Some((FileDigest::of(text)?, FileDigest::of(mmproj)?));
+    }
+    Ok(known.as_ref().expect("just set"))
+}
+
+/// An adapter trained over a dequantized pair names that pair's sha256
+/// (`litevla.adapter.base_sha256` / `mmproj_sha256`); those must be the files being loaded.
+fn check_binding(
+    lora: &Path,
+    text: &Path,
+    mmproj: &Path,
+    known: &mut Option<(FileDigest, FileDigest)>,
+) -> Result<()> {
+    if !lora.is_file() {
+        return Err(Error::ModelNotFound(format!(
+            "LoRA adapter {}: no such file",
+            lora.display()
+        )));
+    }
+    let mut f = std::fs::File::open(lora).map_err(|e| Error::io(lora, e))?;
+    let header = crate::export::read_gguf(&mut f, &lora.display().to_string())?;
+    let bound = |key: &str| {
+        header
+            .metadata
+            .get(key)
+            .and_then(|v| v.to_string().ok())
+            .cloned()
+    };
+    let wants = [
+        (ADAPTER_BASE_KEY, bound(ADAPTER_BASE_KEY)),
+        (ADAPTER_MMPROJ_KEY, bound(ADAPTER_MMPROJ_KEY)),
+    ];
+    if wants.iter().all(|(_, w)| w.is_none()) {
+        return Ok(());
+    }
+    let (t, m) = pair_digests(known, text, mmproj)?;
+    for ((key, want), (what, got)) in wants.iter().zip([("text file", t), ("mmproj", m)]) {
+        if let Some(want) = want.as_ref().filter(|w| **w != got.sha256) {
+            return Err(Error::Integrity {
+                path: lora.display().to_string(),
+                msg: format!(
+                    "this adapter was trained over a base whose {what} has sha256 {want} \
+                     ({key}); {} has sha256 {}: pass the pair it was trained on",
+                    got.path, got.sha256
+                ),
+            });
+        }
+    }
     Ok(())
 }

@@ -257,7 +257,7 @@ impl LlamaPolicy {
         init_backend();
         let model = Model::load(text, opts)?;
         let adapter = match &opts.lora {
-            Some(l) => Some(Adapter::load(&model, l, text, mmproj)?),
+            Some(l) => Some(Adapter::load(&model, l, text)?),
             None => None,
         };
         // An adapter's contract is the task it was trained for; the base's, if any, is not.

@@ -463,7 +463,7 @@ pub fn validate(
         quality(&cn, c, frames, codec),
     ];
     let (conversion, quantization) = match (&fname, decisions.get(2)) {
-        (Some(f), Some(fd)) if specs.f32_gguf.is_some() => {
+        (Some(f), Some(fd)) => {
             quality_rows.push(quality(f, fd, frames, codec));
             (
                 Some(drift((&rn, r), (f, fd), codec)),

@@ -1,12 +1,12 @@
 //! A LoRA adapter GGUF applied at runtime over the text weights (`--lora`): llama.cpp keeps the
 //! base as stored (quantized or not) and adds `scale * alpha / r * B (A x)` to every adapted
-//! matmul. Before it is applied, the adapter must be bound to this base: an adapter trained over
-//! a dequantized pair names the text file's and the mmproj's sha256, and those must be the
-//! files loaded; its action contract, when it has one, is the policy's.
+//! matmul. Its action contract, when it has one, is the policy's. That it was made for this
+//! base (the `litevla.adapter.*` sha256 keys) is checked with the pair's other byte checks,
+//! before anything loads (`runtime::integrity`).
 
 use super::{cpath, gguf_contract_json, read_meta_str, Context, Model};
 use crate::action::ActionContract;
-use crate::artifact::{FileDigest, ADAPTER_BASE_KEY, ADAPTER_MMPROJ_KEY, CONTRACT_KEY};
+use crate::artifact::CONTRACT_KEY;
 use crate::{Error, Result};
 use llama_cpp_sys_2 as sys;
 use std::path::{Path, PathBuf};
@@ -27,8 +27,8 @@ pub(super) struct Adapter {
 }
 
 impl Adapter {
-    /// Loads `lora` for `model` (read from `text`) and checks its binding to `text` + `mmproj`.
-    pub fn load(model: &Model, lora: &RuntimeLora, text: &Path, mmproj: &Path) -> Result<Self> {
+    /// Loads `lora` for `model` (read from `text`).
+    pub fn load(model: &Model, lora: &RuntimeLora, text: &Path) -> Result<Self> {
         let path = &lora.path;
         if !path.is_file() {
             return Err(Error::ModelNotFound(format!(
@@ -64,26 +64,6 @@ impl Adapter {
                 sys::llama_adapter_meta_val_str(ptr.as_ptr(), k, buf, len)
             })
         };
-        for (key, file) in [(ADAPTER_BASE_KEY, text), (ADAPTER_MMPROJ_KEY, mmproj)] {
-            let Some(want) = meta(key)? else { continue };
-            let got = FileDigest::of(file)?;
-            if got.sha256 != want {
-                return Err(Error::Integrity {
-                    path: path.display().to_string(),
-                    msg: format!(
-                        "this adapter was trained over a base whose {} has sha256 {want} \
-                         ({key}); {} has sha256 {}: pass the pair it was trained on",
-                        if key == ADAPTER_BASE_KEY {
-                            "text file"
-                        } else {
-                            "mmproj"
-                        },
-                        file.display(),
-                        got.sha256
-                    ),
-                });
-            }
-        }
         let contract = match meta(CONTRACT_KEY)? {
             Some(json) => Some(gguf_contract_json(model, &json, path)?),
             None => None,
