@@ -24,6 +24,7 @@ pub mod sim;
 pub mod stats;
 pub mod subprocess;
 pub mod thresholds;
+pub mod torch;
 pub mod train;
 pub mod validate;
 

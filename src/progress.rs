@@ -31,6 +31,12 @@ fn output() -> Output {
     OUTPUT.get().copied().unwrap_or(Output::Off)
 }
 
+/// Whether the process shows no progress (`--quiet`, or a library caller that never chose):
+/// what a child program that prints its own progress is told.
+pub fn is_off() -> bool {
+    output() == Output::Off
+}
+
 /// Overrides the interval of plain lines, in seconds (tests set it small).
 pub const INTERVAL_VAR: &str = "LITEVLA_PROGRESS_INTERVAL_SECS";
 

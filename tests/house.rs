@@ -31,6 +31,7 @@ const FLOORS: &[(&str, u32)] = &[
     ("train", 7),
     ("calibrate", 8),
     ("pretrain", 8),
+    ("torch", 8),
     ("validate", 8),
     ("demo", 9),
     ("cli", 10),

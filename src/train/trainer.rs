@@ -121,82 +121,158 @@ pub struct RunSummary {
     pub frames_per_step: usize,
 }
 
-/// Runs `recipe`; with `resume`, continues from the newest checkpoint in its output folder.
-pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSummary> {
-    let dev = Device::Cpu;
-    let out = &recipe.output;
-    if !resume && out.join("metrics.jsonl").exists() {
-        return Err(Error::NotEmpty(out.clone()));
-    }
-    // Everything that can be wrong with the inputs is checked before any compute.
-    let report = crate::data::check(&recipe.dataset, &ProgressBar::hidden());
-    if !report.is_ok() {
-        let first: Vec<String> = report
-            .problems
-            .iter()
-            .take(5)
-            .map(|p| p.to_string())
-            .collect();
-        return Err(Error::Dataset {
-            location: recipe.dataset.display().to_string(),
-            msg: format!(
-                "fails `litevla data check` ({} problems): {}",
-                report.problems.len(),
-                first.join("; ")
-            ),
-        });
-    }
-    // The loader refuses a config whose model_type is not idefics3.
-    let mut lm = LoadedModel::load(&recipe.base_model, &dev)?;
-    let ds = Dataset::open(&recipe.dataset)?;
-    let stats = ActionStats::compute(&ds, Split::Train)?;
-    let contract = ActionContract::build(
-        lm.processor.tokenizer(),
-        &recipe.codec,
-        ds.limits(),
-        Some(stats.quantile_ranges()),
-    )?;
-    let codec = contract.codec()?;
-    let lcfg = recipe.lora.config(&recipe.base_model)?;
-    let adapter = LoraAdapter::init(&mut lm.model, lcfg, recipe.seed)?;
-    let vars = adapter.vars();
-    let level = if recipe.lora.adapts_vision() {
-        Cached::Pixels
-    } else if recipe.lora.adapts_connector() {
-        Cached::Tower
-    } else {
-        Cached::Connector
-    };
+/// What every engine starts from: the inputs checked, the base loaded with the recipe's adapter
+/// attached (A drawn from the recipe's seed, B zero), the action contract, and how far the
+/// frozen vision path reaches.
+pub(crate) struct Setup {
+    pub(crate) lm: LoadedModel,
+    pub(crate) ds: Dataset,
+    pub(crate) contract: ActionContract,
+    pub(crate) adapter: LoraAdapter,
+    pub(crate) level: Cached,
+}
 
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    let t_feat = Instant::now();
-    let mut cache = FeatureCache {
-        level,
-        map: HashMap::new(),
-        computed: 0,
-    };
-    let train = prepare(&lm, &ds, Split::Train, codec.as_ref(), &mut cache, progress)?;
-    let val = prepare(&lm, &ds, Split::Val, codec.as_ref(), &mut cache, progress)?;
-    let feature_seconds = t_feat.elapsed().as_secs_f64();
-    if train.is_empty() || val.is_empty() {
-        return Err(Error::Dataset {
-            location: recipe.dataset.display().to_string(),
-            msg: "fine-tune needs frames in both the train and the val split".into(),
-        });
+impl Setup {
+    /// Everything that can be wrong with the inputs is checked here, before any compute; the
+    /// output folder must not hold a run unless `resume`.
+    pub(crate) fn new(recipe: &Recipe, resume: bool) -> Result<Self> {
+        let out = &recipe.output;
+        if !resume && out.join("metrics.jsonl").exists() {
+            return Err(Error::NotEmpty(out.clone()));
+        }
+        let report = crate::data::check(&recipe.dataset, &ProgressBar::hidden());
+        if !report.is_ok() {
+            let first: Vec<String> = report
+                .problems
+                .iter()
+                .take(5)
+                .map(|p| p.to_string())
+                .collect();
+            return Err(Error::Dataset {
+                location: recipe.dataset.display().to_string(),
+                msg: format!(
+                    "fails `litevla data check` ({} problems): {}",
+                    report.problems.len(),
+                    first.join("; ")
+                ),
+            });
+        }
+        // The loader refuses a config whose model_type is not idefics3.
+        let mut lm = LoadedModel::load(&recipe.base_model, &Device::Cpu)?;
+        let ds = Dataset::open(&recipe.dataset)?;
+        let stats = ActionStats::compute(&ds, Split::Train)?;
+        let contract = ActionContract::build(
+            lm.processor.tokenizer(),
+            &recipe.codec,
+            ds.limits(),
+            Some(stats.quantile_ranges()),
+        )?;
+        let lcfg = recipe.lora.config(&recipe.base_model)?;
+        let adapter = LoraAdapter::init(&mut lm.model, lcfg, recipe.seed)?;
+        let level = if recipe.lora.adapts_vision() {
+            Cached::Pixels
+        } else if recipe.lora.adapts_connector() {
+            Cached::Tower
+        } else {
+            Cached::Connector
+        };
+        Ok(Self {
+            lm,
+            ds,
+            contract,
+            adapter,
+            level,
+        })
     }
-    contract.save(&out.join("contract.json"))?;
 
-    let per_step = recipe.train.batch_size * recipe.train.grad_accum;
-    let by_epochs = recipe.train.max_epochs * train.len() as u64 / per_step as u64;
-    let total = match (recipe.train.max_steps, by_epochs) {
+    /// The split's examples, their image inputs at `level`; fails when the split is empty.
+    pub(crate) fn examples(
+        &self,
+        split: Split,
+        cache: &mut FeatureCache,
+        progress: bool,
+    ) -> Result<Vec<Example>> {
+        let codec = self.contract.codec()?;
+        let ex = prepare(&self.lm, &self.ds, split, codec.as_ref(), cache, progress)?;
+        if ex.is_empty() {
+            return Err(Error::Dataset {
+                location: self.ds.root().display().to_string(),
+                msg: "fine-tune needs frames in both the train and the val split".into(),
+            });
+        }
+        Ok(ex)
+    }
+
+    /// The held-out evaluation of the adapter as it stands (dropout off).
+    pub(crate) fn evaluate(
+        &self,
+        val: &[Example],
+        baseline: &Baseline,
+        max_frames: usize,
+    ) -> Result<Evaluation> {
+        self.adapter.eval();
+        let codec = self.contract.codec()?;
+        evaluate(
+            &self.lm,
+            val,
+            codec.as_ref(),
+            baseline,
+            max_frames,
+            self.level,
+        )
+    }
+
+    /// The run folder's last files: the adapter's record of the quantized pair it was trained
+    /// over (when it was), the loss chart and the page. The adapter itself is already there.
+    pub(crate) fn finish(
+        &self,
+        out: &Path,
+        losses: &[(u64, f64)],
+        eval: &Evaluation,
+    ) -> Result<()> {
+        // An adapter trained over a dequantized pair applies to that pair only: it carries the
+        // pair's record, which export-adapter writes into the adapter GGUF for the runtime to check.
+        if let Some(base) = QuantizedBase::in_dir(&self.lm.files.dir)? {
+            base.save(&out.join("adapter").join(QUANTIZED_BASE_FILE))?;
+        }
+        let steps = losses.last().map_or(0, |l| l.0);
+        write_run_report(out, losses, run_page(eval, steps))
+    }
+}
+
+/// Optimizer steps of `recipe` over `n_train` frames: `max_steps`, or fewer when `max_epochs`
+/// ends first; `world` data-parallel processes share each step's frames.
+pub(crate) fn total_steps(recipe: &Recipe, n_train: usize, world: usize) -> u64 {
+    let per_step = recipe.train.batch_size * recipe.train.grad_accum * world;
+    let by_epochs = recipe.train.max_epochs * n_train as u64 / per_step as u64;
+    match (recipe.train.max_steps, by_epochs) {
         (0, e) => e.max(1),
         (s, 0) => s,
         (s, e) => s.min(e.max(1)),
-    };
+    }
+}
+
+/// Runs `recipe`; with `resume`, continues from the newest checkpoint in its output folder.
+pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSummary> {
+    let out = &recipe.output;
+    let setup = Setup::new(recipe, resume)?;
+    let (lm, adapter, contract, level) = (&setup.lm, &setup.adapter, &setup.contract, setup.level);
+    let vars = adapter.vars();
+
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let t_feat = Instant::now();
+    let mut cache = FeatureCache::new(level);
+    let train = setup.examples(Split::Train, &mut cache, progress)?;
+    let val = setup.examples(Split::Val, &mut cache, progress)?;
+    let feature_seconds = t_feat.elapsed().as_secs_f64();
+    contract.save(&out.join("contract.json"))?;
+
+    let per_step = recipe.train.batch_size * recipe.train.grad_accum;
+    let total = total_steps(recipe, train.len(), 1);
 
     let mut opt = AdamW::new(&vars)?;
     let mut state = start_or_resume(out, resume, recipe.seed, &mut opt, |ck| {
-        restore_adapter(ck, &adapter)
+        restore_adapter(ck, adapter)
     })?;
     let metrics_path = out.join("metrics.jsonl");
     let mut metrics = MetricsLog::open(&metrics_path, state.step)?;
@@ -206,16 +282,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
     let t_train = Instant::now();
     let start_step = state.step;
     let mut last_loss = state.losses.last().map_or(f64::NAN, |l| l.1);
-    let run_eval = || {
-        evaluate(
-            &lm,
-            &val,
-            codec.as_ref(),
-            &baseline,
-            recipe.train.max_eval_frames,
-            level,
-        )
-    };
+    let run_eval = || setup.evaluate(&val, &baseline, recipe.train.max_eval_frames);
     let mut last_eval = None;
     while state.step < total {
         let step = state.step;
@@ -232,7 +299,7 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
                     .collect()
             })
             .collect();
-        let (mut grads, loss) = accumulated_grads(&lm, &vars, &micro, level)?;
+        let (mut grads, loss) = accumulated_grads(lm, &vars, &micro, level)?;
         clip(&mut grads, recipe.optimizer.max_grad_norm)?;
         opt.step(&vars, &grads, lr, &recipe.optimizer)?;
         last_loss = loss;
@@ -240,7 +307,6 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
         let is_last = state.step == total;
         let every = |n: u64| n > 0 && state.step.is_multiple_of(n);
         if every(recipe.train.eval_every) || is_last {
-            adapter.eval();
             let e = run_eval()?;
             row["eval"] = serde_json::to_value(&e).expect("serializes");
             last_eval = Some(e);
@@ -250,24 +316,18 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
             metrics.write(&row)?;
         }
         if every(recipe.train.checkpoint_every) || is_last {
-            save_checkpoint(out, &state, &adapter, &opt, &contract)?;
+            save_checkpoint(out, &state, adapter, &opt, contract)?;
         }
     }
     bar.finish_and_clear();
     let step_seconds = t_train.elapsed().as_secs_f64() / (state.step - start_step).max(1) as f64;
-    adapter.eval();
     // The last step already evaluated, unless the run resumed at its end and took no step.
     let eval = match last_eval {
         Some(e) => e,
         None => run_eval()?,
     };
     adapter.save(&out.join("adapter"))?;
-    // An adapter trained over a dequantized pair applies to that pair only: it carries the
-    // pair's record, which export-adapter writes into the adapter GGUF for the runtime to check.
-    if let Some(base) = QuantizedBase::in_dir(&lm.files.dir)? {
-        base.save(&out.join("adapter").join(QUANTIZED_BASE_FILE))?;
-    }
-    write_run_report(out, &state.losses, run_page(&eval, state.step))?;
+    setup.finish(out, &state.losses, &eval)?;
     Ok(RunSummary {
         output: out.clone(),
         steps: state.step,
@@ -282,10 +342,20 @@ pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSum
 }
 
 /// Frozen outputs keyed by image content and processor settings, at the [`Cached`] level.
-struct FeatureCache {
+pub(crate) struct FeatureCache {
     map: HashMap<[u8; 32], Tensor>,
-    computed: usize,
+    pub(crate) computed: usize,
     level: Cached,
+}
+
+impl FeatureCache {
+    pub(crate) fn new(level: Cached) -> Self {
+        Self {
+            level,
+            map: HashMap::new(),
+            computed: 0,
+        }
+    }
 }
 
 fn prepare(
@@ -486,14 +556,14 @@ pub(crate) fn accumulated_grads(
 }
 
 /// The best constant predictions from the training split.
-struct Baseline {
+pub(crate) struct Baseline {
     median: [f32; DIMS],
     /// Most frequent token at each target position.
     tokens: Vec<u32>,
 }
 
 impl Baseline {
-    fn new(train: &[Example]) -> Self {
+    pub(crate) fn new(train: &[Example]) -> Self {
         let actions: Vec<Action> = train.iter().map(|e| e.action).collect();
         let median = crate::data::stats::median_action(&actions);
         let n = train[0].n_target;
@@ -598,7 +668,8 @@ fn save_checkpoint(
     .map(|_| ())
 }
 
-fn restore_adapter(dir: &Path, adapter: &LoraAdapter) -> Result<()> {
+/// Sets the adapter's factors to those saved in `dir` (a checkpoint or a PEFT adapter folder).
+pub(crate) fn restore_adapter(dir: &Path, adapter: &LoraAdapter) -> Result<()> {
     let wp = dir.join(crate::model::lora::WEIGHTS_FILE);
     let tensors = candle_core::safetensors::load(&wp, &Device::Cpu)?;
     for p in &adapter.params {
