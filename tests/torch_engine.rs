@@ -445,4 +445,12 @@ fn a_vision_target_a_missing_python_and_no_processes_are_refused_before_a_launch
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     let o = run("f", &["--print-command", "--finish"]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    // `--finish` before the printed line ran says what is missing.
+    let o = run("g", &["--finish"]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("the torch run has not finished"),
+        "{}",
+        text(&o)
+    );
 }

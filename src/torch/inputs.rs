@@ -61,6 +61,13 @@ pub struct Summary {
 impl Summary {
     pub fn read(inputs: &Path) -> Result<Self> {
         let p = inputs.join("summary.json");
+        if !p.exists() {
+            return Err(Error::Invalid(format!(
+                "{}: the torch run has not finished (rank 0 writes it last): run the launch \
+                 line to its end, with --resume after an interruption",
+                p.display()
+            )));
+        }
         let text = crate::fsutil::read_text(&p)?;
         serde_json::from_str(&text).map_err(|e| Error::Config {
             path: p.display().to_string(),
