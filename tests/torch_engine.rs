@@ -65,10 +65,10 @@ impl World {
 
     /// `fine-tune` args for run `out` at `batch` frames per process, with `extra` after them.
     fn args(&self, out: &str, batch: usize, extra: &[&str]) -> Vec<String> {
-        let mut v: Vec<String> = ["fine-tune", "-q", "--python", &self.python]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut v: Vec<String> = vec!["fine-tune".into(), "-q".into()];
+        if extra.contains(&"torch") {
+            v.extend(["--python".into(), self.python.clone()]);
+        }
         for set in [
             format!("base_model={}", p(&self.path("tiny"))),
             format!("dataset={}", p(&self.path("data"))),
@@ -421,36 +421,33 @@ fn a_vision_target_a_missing_python_and_no_processes_are_refused_before_a_launch
         args.extend(extra.iter().map(|s| s.to_string()));
         litevla(&args)
     };
-    let text = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).into_owned();
-    let o = run(
-        "v",
-        &["--set", r#"lora.targets=["vision"]"#, "--print-command"],
-    );
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("the torch engine trains adapters of the text model"),
-        "{}",
-        text(&o)
+    // Every refusal exits 2 and says why.
+    let refused = |o: std::process::Output, why: &str| {
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(why), "{err}");
+    };
+    refused(
+        run(
+            "v",
+            &["--set", r#"lora.targets=["vision"]"#, "--print-command"],
+        ),
+        "the torch engine trains adapters of the text model",
     );
     // The interpreter is tried first: nothing is prepared for a run that cannot start.
-    let o = run("m", &["--python", "/no/such/python"]);
-    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
-    assert!(
-        text(&o).contains("--python /no/such/python cannot be run"),
-        "{}",
-        text(&o)
+    refused(
+        run("m", &["--python", "/no/such/python"]),
+        "--python /no/such/python cannot be run",
     );
     assert!(!root.join("m").exists());
-    let o = run("n", &["--nproc", "0"]);
-    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
-    let o = run("f", &["--print-command", "--finish"]);
-    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
-    // `--finish` before the printed line ran says what is missing.
-    let o = run("g", &["--finish"]);
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("the torch run has not finished"),
-        "{}",
-        text(&o)
+    refused(run("n", &["--nproc", "0"]), "--nproc");
+    // A torch-only flag without the engine is refused, not ignored.
+    let out = format!("output={}", p(&root.join("c")));
+    refused(
+        litevla(&["fine-tune", "--nproc", "2", "--set", &out]),
+        "--nproc is an option of the torch engine",
     );
+    refused(run("f", &["--print-command", "--finish"]), "--finish");
+    // `--finish` before the printed line ran says what is missing.
+    refused(run("g", &["--finish"]), "the torch run has not finished");
 }

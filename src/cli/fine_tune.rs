@@ -29,7 +29,7 @@ pub enum Engine {
     Torch,
 }
 
-/// The torch engine's launch (ignored by candle).
+/// The torch engine's launch (refused with `--engine candle`).
 #[derive(Debug, clap::Args)]
 pub struct TorchArgs {
     /// Processes per node (one per GPU; on CPUs, each takes its share of the cores).
@@ -57,7 +57,37 @@ pub struct TorchArgs {
     pub launcher_args: Vec<String>,
 }
 
+impl TorchArgs {
+    /// The first flag given that only the torch engine reads.
+    fn first_given(&self) -> Option<&'static str> {
+        [
+            (self.nproc != 1, "--nproc"),
+            (self.nnodes != 1, "--nnodes"),
+            (
+                self.launcher != crate::torch::Launcher::Torchrun,
+                "--launcher",
+            ),
+            (self.python.is_some(), "--python"),
+            (self.threads != 0, "--threads"),
+            (self.print_command, "--print-command"),
+            (self.finish, "--finish"),
+            (!self.launcher_args.is_empty(), "-- LAUNCHER ARGS"),
+        ]
+        .into_iter()
+        .find_map(|(given, flag)| given.then_some(flag))
+    }
+}
+
 pub fn run(args: FineTuneArgs) -> anyhow::Result<ExitCode> {
+    if args.engine == Engine::Candle {
+        if let Some(flag) = args.torch.first_given() {
+            return Err(crate::Error::Usage {
+                flag: flag.into(),
+                msg: "is an option of the torch engine: add --engine torch".into(),
+            }
+            .into());
+        }
+    }
     let a = &args.recipe;
     let (text, origin) = a.text(crate::train::recipe::DEMO, "embedded demo recipe")?;
     let mut recipe = crate::train::Recipe::parse(&text, &origin, &a.sets)?;
