@@ -142,6 +142,12 @@ fn the_first_step_is_candles_and_two_ranks_train_what_one_rank_does() {
         r0 <= 1e-4,
         "first-step loss differs from candle's by {r0:e}"
     );
+    let worst = (0..STEPS as usize)
+        .map(|s| rel(two[s].0, one[s].0))
+        .fold(0.0, f64::max);
+    eprintln!(
+        "2 x B against 1 x 2B: largest relative loss difference over {STEPS} steps {worst:.1e}"
+    );
     for s in 0..5 {
         let r = rel(two[s].0, one[s].0);
         assert!(

@@ -154,8 +154,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn two_ranks_share_the_frames_one_rank_takes() {
-        // Step s's slots are global samples s * per_step.., whatever the split into ranks.
+    fn slot_k_of_step_s_is_the_trainers_global_sample_s_per_step_plus_k() {
+        // So any split of a step's slots into ranks covers the frames one process takes (the
+        // ranks' slicing itself is the script's, checked by tests/torch_engine.rs).
         let one = schedule(3, 4, 8, 13);
         let two = schedule(3, 2, 16, 13);
         assert_eq!(one.concat(), two.concat());

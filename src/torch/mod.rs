@@ -81,6 +81,16 @@ pub fn fine_tune(
         launch::run(&argv)?;
     }
     let summary = Summary::read(&dir)?;
+    // PEFT trained the factors litevla's adapter has, no more (a target pattern read another
+    // way would adapt other modules).
+    if summary.lora_params != setup.adapter.num_params() {
+        return Err(Error::Invalid(format!(
+            "{}: the torch run trained {} LoRA parameters, litevla's adapter has {}",
+            dir.join("summary.json").display(),
+            summary.lora_params,
+            setup.adapter.num_params()
+        )));
+    }
     let adapter_dir = out.join("adapter");
     restore_adapter(&adapter_dir, &setup.adapter)?;
     let val = setup.examples(
