@@ -24,6 +24,7 @@ by the command `litevla fine-tune --engine torch --print-command` prints.
 import argparse
 import contextlib
 import ctypes
+import inspect
 import json
 import os
 import shutil
@@ -33,13 +34,18 @@ import time
 
 import torch
 import torch.nn.functional as F
+import transformers
 from accelerate import Accelerator
 from peft import PeftModel, set_peft_model_state_dict
 from safetensors.torch import load_file
 from transformers import Idefics3ForConditionalGeneration
+from transformers.modeling_outputs import BaseModelOutputWithPooling
 
 CHECKPOINT_PREFIX = "checkpoint-"
 PLAN_FORMAT = 1
+# Runs on transformers 4.x (requirements.txt's 4.54.1) and 5.x, which renamed from_pretrained's
+# `torch_dtype` to `dtype` (4.54 knows only the old name).
+DTYPE_KW = "dtype" if int(transformers.__version__.split(".")[0]) >= 5 else "torch_dtype"
 
 
 def fail(msg):
@@ -104,15 +110,38 @@ class TargetLoss(torch.nn.Module):
 
     def forward(self, ids, features, rows, targets):
         inner = self.peft.base_model.model  # Idefics3ForConditionalGeneration with LoRA layers
-        h = inner.model(input_ids=ids, image_hidden_states=features, use_cache=False).last_hidden_state
+        h = text_hidden(inner.model, ids, features)
         logits = inner.lm_head(h[rows[0], rows[1]])
         return F.cross_entropy(logits, targets, reduction="sum")
+
+
+def image_features(model, pixels):
+    """The connector's output, (images, seq, hidden). 4.x's get_image_features returns that
+    tensor; 5.x returns a BaseModelOutputWithPooling whose last_hidden_state is the vision
+    tower's output (before the connector) and whose pooler_output is the connector's output,
+    one (images * seq, hidden) tensor per sample."""
+    out = model.get_image_features(pixels)
+    if torch.is_tensor(out):
+        return out
+    pooled = torch.cat(list(out.pooler_output), 0)
+    return pooled.reshape(out.last_hidden_state.shape[0], -1, pooled.shape[-1])
+
+
+def text_hidden(model, ids, features):
+    """The text model's last hidden states with `features` in the image slots. 5.x replaced
+    forward's `image_hidden_states` with `mm_encoder_outputs` (get_image_features' output, of
+    which it reads pooler_output); the old keyword lands in its **kwargs, silently unused."""
+    if "image_hidden_states" in inspect.signature(model.forward).parameters:
+        kw = {"image_hidden_states": features}
+    else:
+        kw = {"mm_encoder_outputs": {"image": BaseModelOutputWithPooling(pooler_output=features)}}
+    return model(input_ids=ids, use_cache=False, **kw).last_hidden_state
 
 
 def frame_features(inner, pixels, slots):
     """The connector's output for every image slot of a frame (one tile serves every slot of a
     1x1 grid, as litevla's `fill_slots` does)."""
-    f = inner.model.get_image_features(pixels[None])
+    f = image_features(inner.model, pixels[None])
     if f.shape[0] != slots:
         f = f.repeat(slots, 1, 1)
     return f
@@ -199,7 +228,7 @@ def main():
     main_rank = acc.is_main_process
     out = args.output
 
-    base = Idefics3ForConditionalGeneration.from_pretrained(m["base_model"], torch_dtype=torch.float32)
+    base = Idefics3ForConditionalGeneration.from_pretrained(m["base_model"], **{DTYPE_KW: torch.float32})
     peft = PeftModel.from_pretrained(base, os.path.join(args.inputs, "init-adapter"), is_trainable=True)
     trainable = [n for n, p in peft.named_parameters() if p.requires_grad]
     frozen_path = [n for n in trainable if "vision_model" in n or "connector" in n]

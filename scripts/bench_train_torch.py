@@ -18,13 +18,21 @@ step.safetensors).
 """
 import argparse
 import json
+import os
 import statistics
+import sys
 import time
 
+import peft
 import torch
+import transformers
 from peft import LoraConfig, get_peft_model
 from safetensors.torch import load_file
 from transformers import Idefics3ForConditionalGeneration
+
+# The torch engine's transformers 4.x / 5.x shims, so both run the model the same way.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python"))
+from litevla_torch_train import DTYPE_KW, image_features, text_hidden  # noqa: E402
 
 
 def peak_rss():
@@ -34,6 +42,12 @@ def peak_rss():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024
     return None
+
+
+def sync(device):
+    """A GPU's kernels return before they ran: wait for them before reading the clock."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def main():
@@ -49,12 +63,14 @@ def main():
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     s = json.load(open(args.settings))
-    t = load_file(args.inputs)
+    # litevla's --device, which PyTorch names the same way ("cpu", "cuda:N").
+    device = torch.device(s.get("device", "cpu"))
+    t = {k: v.to(device) for k, v in load_file(args.inputs).items()}
     ids = t["input_ids"].to(torch.long)[None]
     pixels = t["pixel_values"][None]
     n_prompt, n_target = s["n_prompt"], ids.shape[1] - s["n_prompt"]
 
-    base = Idefics3ForConditionalGeneration.from_pretrained(args.checkpoint, torch_dtype=torch.float32)
+    base = Idefics3ForConditionalGeneration.from_pretrained(args.checkpoint, **{DTYPE_KW: torch.float32})
     cfg = LoraConfig(
         r=s["r"],
         lora_alpha=s["alpha"],
@@ -63,15 +79,16 @@ def main():
         bias="none",
         task_type="CAUSAL_LM",
     )
-    model = get_peft_model(base, cfg)
+    model = get_peft_model(base, cfg).to(device)
     model.train()
     inner = model.base_model.model  # Idefics3ForConditionalGeneration with LoRA layers
     with torch.no_grad():
-        features = inner.model.get_image_features(pixels)
+        features = image_features(inner.model, pixels)
         vision_times = []
         for _ in range(args.vision_runs):
             t0 = time.perf_counter()
-            inner.model.get_image_features(pixels)
+            image_features(inner.model, pixels)
+            sync(device)
             vision_times.append(time.perf_counter() - t0)
     ours = t.get("features")
     vision_diff = None
@@ -88,7 +105,7 @@ def main():
     target = ids[0, n_prompt:]
 
     def step():
-        h = inner.model(input_ids=ids, image_hidden_states=features, use_cache=False).last_hidden_state
+        h = text_hidden(inner.model, ids, features)
         logits = inner.lm_head(h[0, n_prompt - 1 : n_prompt - 1 + n_target])
         loss = torch.nn.functional.cross_entropy(logits, target)
         opt.zero_grad(set_to_none=True)
@@ -109,6 +126,9 @@ def main():
         json.dumps(
             {
                 "engine": f"torch {torch.__version__}",
+                "transformers": transformers.__version__,
+                "peft": peft.__version__,
+                "device": str(device),
                 "threads": torch.get_num_threads(),
                 "attn_implementation": inner.config._attn_implementation,
                 "seq_len": ids.shape[1],

@@ -6,7 +6,13 @@
 # JetPack's toolkit in /usr/local/cuda is used as it is.
 #
 #   scripts/build-cuda.sh                 --features cuda: $target/release/litevla
-#   scripts/build-cuda.sh --candle        --features candle-cuda (candle's reference on GPU 0 too)
+#   scripts/build-cuda.sh --candle        --features cuda,candle-cuda: candle on the GPU too
+#                                         (`--device`: fine-tune, pretrain, infer, bench-train,
+#                                         the FP32 reference); after the plain build it compiles
+#                                         candle's kernels only, not llama.cpp again
+#   scripts/build-cuda.sh --candle-only   --features candle-cuda: a training binary, llama.cpp
+#                                         on the CPU (no llama.cpp CUDA sources to compile)
+#   scripts/build-cuda.sh --profile dev   another cargo profile (dev is the tests' opt-level 3)
 #   CUDA_ARCHS="90-real" scripts/build-cuda.sh    other GPUs (default on x86-64: 87-real;90-real,
 #                                                 the Orin's and H100-class; on aarch64, i.e. on
 #                                                 the Orin itself: 87-real; nvcc 11.8 knows <= 90)
@@ -18,12 +24,19 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 features=cuda
-for a in "$@"; do
-    case "$a" in
-        --candle) features=candle-cuda ;;
-        *) echo "build-cuda.sh: unknown argument $a (use --candle)" >&2; exit 2 ;;
+profile=release
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --candle) features=cuda,candle-cuda ;;
+        --candle-only) features=candle-cuda ;;
+        --profile) profile="${2:?--profile needs a cargo profile}"; shift ;;
+        *) echo "build-cuda.sh: unknown argument $1 (use --candle, --candle-only, --profile P)" >&2
+           exit 2 ;;
     esac
+    shift
 done
+# cargo's folder for the profile (dev builds into debug/).
+out_dir=$([ "$profile" = dev ] && echo debug || echo "$profile")
 
 [ -x /usr/local/cuda/bin/nvcc ] && export PATH="/usr/local/cuda/bin:$PATH"
 if ! command -v nvcc >/dev/null; then
@@ -83,7 +96,7 @@ fi
 # would not reach it: CUDA configures made with other settings are removed first.
 stamp="$archs|${CMAKE_CUDA_FLAGS:-}|$shim"
 if [ "$(cat "$target/.litevla-cuda-stamp" 2>/dev/null)" != "$stamp" ]; then
-    for cache in "$target"/release/build/llama-cpp-sys-2-*/out/build/CMakeCache.txt; do
+    for cache in "$target/$out_dir"/build/llama-cpp-sys-2-*/out/build/CMakeCache.txt; do
         if [ -f "$cache" ] && grep -q '^GGML_CUDA:BOOL=ON' "$cache"; then rm -rf "$(dirname "$cache")"; fi
     done
     echo "$stamp" > "$target/.litevla-cuda-stamp"
@@ -102,9 +115,9 @@ if [ ! -f /usr/local/cuda/lib64/libcudart_static.a ] && [ -f "$multiarch/libcuda
     export CUDA_LIBRARY_PATH="$farm" CUDA_PATH=/usr
 fi
 start=$(date +%s)
-cargo build --release --features "$features" --target-dir "$target"
+cargo build --profile "$profile" --features "$features" --target-dir "$target"
 secs=$(( $(date +%s) - start ))
-bin="$target/release/litevla"
+bin="$target/$out_dir/litevla"
 if [ "$features" = cuda ] && ldd "$bin" | grep -q 'libcuda\.so'; then
     echo "build-cuda.sh: $bin links libcuda; the cuda feature must not (GGML_CUDA_NO_VMM)" >&2
     exit 1

@@ -1,22 +1,27 @@
 #!/usr/bin/env bash
-# Frame -> action on a GPU: the 256M Q4_K_M with every layer and the mmproj on the GPU
-# (`--n-gpu-layers -1`), against stock llama-mtmd-cli built with CUDA from the same vendored
-# llama.cpp, in one `litevla bench --peers` run. Writes one JSON: the bench report (every run's
-# time, stages, both builds with their GPUs, the peer) plus `gpu_bench` (model, build times,
-# the issue's goals: p50 < 30 ms, p99/p50 < 1.05). Exit 1 when a goal is missed.
+# The GPU's figures in one JSON:
+# - frame -> action: the 256M Q4_K_M with every layer and the mmproj on the GPU
+#   (`--n-gpu-layers -1`), against stock llama-mtmd-cli built with CUDA from the same vendored
+#   llama.cpp, in one `litevla bench --peers` run;
+# - the 256M fine-tune step and the vision forward in candle on the GPU (`bench-train --device
+#   cuda`) beside PyTorch + PEFT on the same GPU ($LITEVLA_PYTHON, else ~/.cache/litevla-py:
+#   python/requirements.txt's torch, a CUDA wheel), in one run.
+# The JSON is the bench report (every run's time, stages, both builds with their GPUs, the peer)
+# plus `gpu_bench` (model, build times, the bench-train report, the issue's goals: p50 < 30 ms,
+# p99/p50 < 1.05, step <= 0.9x PyTorch's with the same first loss within 1e-4 relative). Exit 1
+# when a goal is missed.
 #
 #   scripts/gpu-bench.sh [--out gpu-bench.json] [--work DIR] [--runs 300]
 #                        [--litevla BIN] [--mtmd-cli BIN]
 #
-# Without --litevla / --mtmd-cli it builds both (scripts/build-cuda.sh; CMake for the CLI) for
+# Without --litevla / --mtmd-cli it builds both (scripts/build-cuda.sh --candle; CMake for the CLI) for
 # the GPU that nvidia-smi reports; cached under ~/.cache, a second run builds nothing. The model
 # is the real-text 256M (SmolLM2-135M-Instruct under a scaffolded vision tower; the GGUF from
 # scripts/fetch-smollm2.sh in $LITEVLA_WEIGHTS) when that file is there, else the random-init
 # 256M of the same shapes, which times the same (the JSON says which). It carries a bins
 # contract from a one-step LoRA (the contract is what `bench` parses; one step leaves the weights
-# within one optimizer step of the base). Not yet timed on a GPU machine (none lent); on the
-# 2-core CPU machine the slow step is the one-step fine-tune caching the vision features of
-# the data's 137 frames on the CPU.
+# within one optimizer step of the base; it trains on the GPU, `--device auto`). Not yet run on
+# a GPU machine (none lent to the sessions that wrote it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=gpu-bench.json
@@ -47,7 +52,7 @@ mkdir -p "$work"
 t0=$(date +%s)
 
 if [ -z "$bin" ]; then
-    CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/litevla-cuda-target}" scripts/build-cuda.sh
+    CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/litevla-cuda-target}" scripts/build-cuda.sh --candle
     bin="${CARGO_TARGET_DIR:-$HOME/.cache/litevla-cuda-target}/release/litevla"
 fi
 t_ours=$(date +%s)
@@ -102,17 +107,26 @@ mkdir -p "$m"
         --threads "$(nproc)"
 t_model=$(date +%s)
 
+# The step on the paper's recipe (recipes/smolvlm-256m-lora.toml, bench-train's default).
+python="${LITEVLA_PYTHON:-$HOME/.cache/litevla-py/bin/python}"
+peer=()
+[ -x "$python" ] && peer=(--python "$python")
+"$bin" bench-train --model "$m/base" --device cuda --steps 20 --warmup 3 --vision-runs 10 \
+    "${peer[@]}" --json "$work/bench-train.json"
+t_train=$(date +%s)
+
 report="$work/bench.json"
 "$bin" bench --model "$m/export/$name-q4_k_m.gguf" --mmproj "$m/export/mmproj-$name-f16.gguf" \
     --runs "$runs" --warmup 10 --n-gpu-layers -1 --peers --peer-runs 10 --llama-mtmd-cli "$mtmd" \
     --json "$report"
 t_bench=$(date +%s)
 
-python3 - "$report" "$out" "$gpu" "$model" "$CUDA_ARCHS" \
-    $((t_ours - t0)) $((t_stock - t_ours)) $((t_model - t_stock)) $((t_bench - t_model)) <<'EOF'
+python3 - "$report" "$out" "$gpu" "$model" "$CUDA_ARCHS" "$work/bench-train.json" \
+    $((t_ours - t0)) $((t_stock - t_ours)) $((t_model - t_stock)) $((t_train - t_model)) \
+    $((t_bench - t_train)) <<'EOF'
 import json, sys
-src, out, gpu, model, archs = sys.argv[1:6]
-ours_s, stock_s, model_s, bench_s = map(int, sys.argv[6:10])
+src, out, gpu, model, archs, train_src = sys.argv[1:7]
+ours_s, stock_s, model_s, train_s, bench_s = map(int, sys.argv[7:12])
 r = json.load(open(src))
 s = r["end_to_end"]
 p50, p99 = s["p50_ms"], s["p99_ms"]
@@ -120,9 +134,20 @@ goals = {
     "p50_below_30_ms": {"value": p50, "met": p50 < 30.0},
     "p99_over_p50_below_1.05": {"value": p99 / p50, "met": p99 / p50 < 1.05},
 }
+t = json.load(open(train_src))
+if t.get("torch"):
+    ours, theirs = t["litevla"], t["torch"]
+    ratio = ours["median_s"] / theirs["median_s"]
+    rel = abs(ours["first_loss"] - theirs["first_loss"]) / abs(theirs["first_loss"])
+    goals["step_at_most_0.9x_pytorch"] = {"value": ratio, "met": ratio <= 0.9}
+    goals["first_loss_within_1e-4_relative"] = {"value": rel, "met": rel <= 1e-4}
+else:
+    print("gpu-bench: no PyTorch peer (no torch venv): the step goals are not measured")
+    goals["step_at_most_0.9x_pytorch"] = {"value": float("nan"), "met": False}
 r["gpu_bench"] = {
-    "gpu": gpu, "model": model, "cuda_archs": archs, "goals": goals,
-    "seconds": {"build_litevla": ours_s, "build_stock": stock_s, "model": model_s, "bench": bench_s},
+    "gpu": gpu, "model": model, "cuda_archs": archs, "goals": goals, "bench_train": t,
+    "seconds": {"build_litevla": ours_s, "build_stock": stock_s, "model": model_s,
+                "bench_train": train_s, "bench": bench_s},
 }
 tmp = out + ".tmp"
 json.dump(r, open(tmp, "w"), indent=2)

@@ -111,3 +111,49 @@ fn usage_errors_exit_2() {
     expect(&["validate", "--no-such-flag"], 2);
     expect(&["no-such-command"], 2);
 }
+
+/// `--device` on every command that runs candle: a value that is no device, and (on a build
+/// without candle's CUDA) an explicit CUDA device, exit 2 before any work, naming the flag;
+/// nothing is written.
+#[test]
+fn a_device_that_cannot_be_had_exits_2_naming_it() {
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("run");
+    let set_out = format!("output={}", p(&out));
+    let commands: [Vec<&str>; 5] = [
+        vec![
+            "fine-tune",
+            "--set",
+            "dataset=no-such-data",
+            "--set",
+            &set_out,
+        ],
+        vec!["pretrain", "--set", &set_out],
+        vec![
+            "infer",
+            "--model",
+            "no-such",
+            "--image",
+            "x.png",
+            "--instruction",
+            "go",
+        ],
+        vec!["bench-train", "--model", "no-such"],
+        vec!["sim", "--policy", "no-such", "--episodes", "1"],
+    ];
+    for cmd in &commands {
+        let msg = expect(&[cmd.as_slice(), &["--device", "gpu"]].concat(), 2);
+        assert!(
+            msg.contains("--device") && msg.contains("auto, cpu, cuda or cuda:N"),
+            "{msg}"
+        );
+        if !cfg!(feature = "candle-cuda") {
+            let msg = expect(&[cmd.as_slice(), &["--device", "cuda:1"]].concat(), 2);
+            assert!(
+                msg.contains("--device cuda:1") && msg.contains("built without candle's CUDA"),
+                "{cmd:?}: {msg}"
+            );
+        }
+    }
+    assert!(!out.exists());
+}

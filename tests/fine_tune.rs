@@ -2,6 +2,7 @@
 
 mod common;
 
+use candle_core::Device;
 use litevla::model::scaffold::{write_scaffold, Preset, WeightDtype};
 use litevla::sim::synth::{synthesize, SynthOptions};
 use litevla::train::{fine_tune, Recipe};
@@ -62,7 +63,10 @@ fn demo(root: &Path, out: &str, extra: &[&str]) -> Recipe {
 }
 
 fn err_of(recipe: &Recipe) -> String {
-    fine_tune(recipe, false, false).err().unwrap().to_string()
+    fine_tune(recipe, false, false, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string()
 }
 
 #[test]
@@ -122,7 +126,7 @@ fn resume_after_kill_continues_from_the_checkpoint_to_the_uninterrupted_result()
         "lora.dropout=0.1",
     ];
     let whole = demo(&s.root, "whole", &extra);
-    fine_tune(&whole, false, false).unwrap();
+    fine_tune(&whole, false, false, &Device::Cpu).unwrap();
 
     let mut args: Vec<String> = vec!["fine-tune".into()];
     for set in sets(&s.root, "killed", &extra) {
@@ -203,7 +207,7 @@ fn vision_tower_lora_trains_through_the_tower_every_step() {
             "train.max_eval_frames=4",
         ],
     );
-    let summary = fine_tune(&recipe, false, false).unwrap();
+    let summary = fine_tune(&recipe, false, false, &Device::Cpu).unwrap();
     assert_eq!(summary.steps, 3);
     // Every LoRA B (zeros at init) moved, the tower's included: gradients flow through the
     // tower, which runs on the cached pixels every step.

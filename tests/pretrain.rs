@@ -3,6 +3,7 @@
 
 mod common;
 
+use candle_core::Device;
 use litevla::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
 use litevla::pretrain::{pretrain, PretrainRecipe};
 use std::path::{Path, PathBuf};
@@ -84,7 +85,7 @@ fn resumes_to_the_same_loss(extra: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let base = scaffold(tmp.path());
     let whole = tmp.path().join("whole");
-    let s = pretrain(&recipe(&base, &whole, extra), false, false).unwrap();
+    let s = pretrain(&recipe(&base, &whole, extra), false, false, &Device::Cpu).unwrap();
     assert_eq!(s.steps, 8);
 
     let killed = tmp.path().join("killed");
@@ -152,11 +153,8 @@ fn resumes_to_the_same_loss(extra: &[&str]) {
     for f in ["config.json", "model.safetensors", "tokenizer.json"] {
         assert!(killed.join("model").join(f).is_file(), "{f}");
     }
-    litevla::model::LoadedModel::load(
-        &killed.join("model").display().to_string(),
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
+    litevla::model::LoadedModel::load(&killed.join("model").display().to_string(), &Device::Cpu)
+        .unwrap();
     // The resume started at the checkpoint's step: it kept the killed run's rows up to it and
     // dropped the later ones, which it redid.
     let kept: Vec<u64> = steps(&b)
@@ -180,7 +178,7 @@ fn resumes_to_the_same_loss(extra: &[&str]) {
 
 /// Asserts the safetensors files hold the same tensors, equal to within rounding.
 fn assert_same_tensors(a: &Path, b: &Path) {
-    let load = |p: &Path| candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
+    let load = |p: &Path| candle_core::safetensors::load(p, &Device::Cpu).unwrap();
     let (a, b) = (load(a), load(b));
     let names = |m: &std::collections::HashMap<String, candle_core::Tensor>| {
         m.keys().cloned().collect::<std::collections::BTreeSet<_>>()
@@ -274,7 +272,7 @@ fn a_frozen_tower_trains_the_connector_and_text_model_only() {
         &out,
         &["train.max_steps=2", "train.frozen_tower_steps=2"],
     );
-    pretrain(&r, false, false).unwrap();
+    pretrain(&r, false, false, &Device::Cpu).unwrap();
     let read = |dir: &Path| std::fs::read(dir.join("model.safetensors")).unwrap();
     let (before, after) = (read(&base), read(&out.join("model")));
     let (before, after) = (

@@ -39,6 +39,9 @@ pub struct BenchTrainArgs {
     /// Write the full report (per-step times) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Where candle's step runs; the PyTorch step runs on the same device.
+    #[command(flatten)]
+    pub device: crate::model::DeviceArg,
 }
 
 fn mib(b: Option<u64>) -> String {
@@ -71,6 +74,7 @@ pub fn run(a: BenchTrainArgs) -> anyhow::Result<ExitCode> {
         python: a.python,
         script: a.script,
         work_dir: work.clone(),
+        device: a.device.device,
     };
     let bar = crate::progress::bar(0, "bench-train", "steps").with_style(
         ProgressStyle::with_template("{msg:>18} [{bar:40}] {pos}/{len} steps {elapsed}")

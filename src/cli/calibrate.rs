@@ -83,6 +83,14 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<ExitCode> {
         }
         .into());
     }
+    if a.engine.device.device != crate::model::DeviceChoice::Auto {
+        return Err(crate::Error::Usage {
+            flag: "--device".into(),
+            msg: "is where candle runs; calibrate runs llama.cpp's F32 GGUF (use --n-gpu-layers)"
+                .into(),
+        }
+        .into());
+    }
     let engine = a.engine.options();
     let staging = a.model.is_dir().then(|| {
         let mut s = a.out.clone().into_os_string();

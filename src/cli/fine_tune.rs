@@ -19,6 +19,9 @@ pub struct FineTuneArgs {
     /// `candle` trains here; `torch` runs the same recipe on PyTorch DDP (docs/torch.md).
     #[arg(long, value_enum, default_value_t = Engine::Candle)]
     pub engine: Engine,
+    /// Where candle trains (the torch engine: where litevla evaluates its adapter).
+    #[command(flatten)]
+    pub device: crate::model::DeviceArg,
     #[command(flatten)]
     pub torch: TorchArgs,
 }
@@ -88,6 +91,7 @@ pub fn run(args: FineTuneArgs) -> anyhow::Result<ExitCode> {
             .into());
         }
     }
+    let device = args.device.device.open()?;
     let a = &args.recipe;
     let (text, origin) = a.text(crate::train::recipe::DEMO, "embedded demo recipe")?;
     let mut recipe = crate::train::Recipe::parse(&text, &origin, &a.sets)?;
@@ -119,9 +123,9 @@ pub fn run(args: FineTuneArgs) -> anyhow::Result<ExitCode> {
         recipe.base_model = dir.display().to_string();
     }
     let s = match args.engine {
-        Engine::Candle => crate::train::fine_tune(&recipe, a.resume, true)
+        Engine::Candle => crate::train::fine_tune(&recipe, a.resume, true, &device)
             .with_context(|| format!("fine-tuning with {origin}"))?,
-        Engine::Torch => match torch(&recipe, a.resume, &args.torch)
+        Engine::Torch => match torch(&recipe, a.resume, &device, &args.torch)
             .with_context(|| format!("fine-tuning with {origin} on PyTorch"))?
         {
             Some(s) => s,
@@ -129,12 +133,13 @@ pub fn run(args: FineTuneArgs) -> anyhow::Result<ExitCode> {
         },
     };
     println!(
-        "{}: {} steps, final loss {:.4}, {} LoRA parameters, {:.3} s/step",
+        "{}: {} steps, final loss {:.4}, {} LoRA parameters, {:.3} s/step on {}",
         s.output.display(),
         s.steps,
         s.final_loss,
         s.lora_params,
-        s.step_seconds
+        s.step_seconds,
+        crate::model::device::label(&device)
     );
     if args.engine == Engine::Torch {
         println!(
@@ -165,6 +170,7 @@ fn print_eval(e: &crate::train::Evaluation) {
 fn torch(
     recipe: &crate::train::Recipe,
     resume: bool,
+    device: &candle_core::Device,
     t: &TorchArgs,
 ) -> anyhow::Result<Option<crate::train::RunSummary>> {
     use crate::torch::{Stage, TorchRun};
@@ -189,7 +195,7 @@ fn torch(
         Stage::All
     };
     Ok(
-        match crate::torch::fine_tune(recipe, resume, true, &opts, stage)? {
+        match crate::torch::fine_tune(recipe, resume, true, device, &opts, stage)? {
             TorchRun::Printed { line } => {
                 println!("{line}");
                 eprintln!(

@@ -22,10 +22,12 @@ pub struct InferArgs {
     /// Write input_ids, pixel_values, prompt_logits and step_logits as safetensors here.
     #[arg(long)]
     pub dump: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: crate::model::DeviceArg,
 }
 
 pub fn run(args: InferArgs) -> Result<()> {
-    let dev = Device::Cpu;
+    let dev = args.device.device.open()?;
     let t0 = Instant::now();
     let lm = crate::model::LoadedModel::load(&args.model, &dev)
         .with_context(|| format!("loading model {}", args.model))?;
@@ -55,7 +57,8 @@ pub fn run(args: InferArgs) -> Result<()> {
     println!("tokens: {:?}", g.tokens);
     println!("text: {text:?}");
     eprintln!(
-        "load {:.0} ms, preprocess {:.1} ms, vision {:.0} ms, prefill {:.0} ms, decode {:.0} ms ({} tokens)",
+        "on {}: load {:.0} ms, preprocess {:.1} ms, vision {:.0} ms, prefill {:.0} ms, decode {:.0} ms ({} tokens)",
+        crate::model::device::label(&dev),
         ms(load),
         ms(preprocess),
         ms(encode),
@@ -69,7 +72,7 @@ pub fn run(args: InferArgs) -> Result<()> {
         let n = enc.input_ids.len();
         t.insert(
             "input_ids".into(),
-            Tensor::from_vec(enc.input_ids.clone(), n, &dev)?,
+            Tensor::from_vec(enc.input_ids.clone(), n, &Device::Cpu)?,
         );
         t.insert("pixel_values".into(), enc.pixels.tensor.clone());
         t.insert("image_features".into(), feats);
@@ -81,7 +84,7 @@ pub fn run(args: InferArgs) -> Result<()> {
         }
         t.insert(
             "generated_ids".into(),
-            Tensor::new(g.tokens.as_slice(), &dev)?,
+            Tensor::new(g.tokens.as_slice(), &Device::Cpu)?,
         );
         let path = dir.join("infer.safetensors");
         crate::fsutil::save_safetensors_atomic(&t, &path)?;

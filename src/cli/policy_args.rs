@@ -57,7 +57,8 @@ impl PolicyArgs {
     }
 }
 
-/// How the engine runs (llama.cpp; candle reads `threads`, `n_ctx` and `max_new_tokens`).
+/// How the engine runs (llama.cpp; candle reads `threads`, `n_ctx`, `max_new_tokens` and
+/// `device`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct EngineArgs {
     /// CPU threads (llama.cpp, mtmd and candle); default: all cores.
@@ -87,6 +88,9 @@ pub struct EngineArgs {
     /// The adapter's scale (1: as trained).
     #[arg(long, default_value_t = 1.0, requires = "lora")]
     pub lora_scale: f32,
+    /// Where a checkpoint policy (the candle engine) runs.
+    #[command(flatten)]
+    pub device: crate::model::DeviceArg,
 }
 
 impl EngineArgs {
@@ -107,6 +111,7 @@ impl EngineArgs {
                 path,
                 scale: self.lora_scale,
             }),
+            device: self.device.device,
             ..EngineOptions::default()
         }
     }

@@ -9,6 +9,7 @@ use crate::data::{Dataset, Split};
 use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
 use crate::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtype};
+use crate::model::DeviceChoice;
 use crate::pretrain::pretrain;
 use crate::runtime::{open_policy, PolicySpec};
 use crate::sim::eval::Sweep;
@@ -88,7 +89,9 @@ pub(super) fn making<'a>(
                 if pre_run.exists() {
                     std::fs::remove_dir_all(pre_run).map_err(|e| Error::io(pre_run, e))?;
                 }
-                pretrain(&plan.pre_recipe, false, true).map(|_| ())
+                // The demo trains where `--device auto` would: a GPU when the build has one.
+                let dev = DeviceChoice::Auto.open()?;
+                pretrain(&plan.pre_recipe, false, true, &dev).map(|_| ())
             },
         ));
     }
@@ -136,7 +139,7 @@ pub(super) fn making<'a>(
             if run.exists() {
                 std::fs::remove_dir_all(run).map_err(|e| Error::io(run, e))?;
             }
-            let s = fine_tune(&plan.recipe, false, true)?;
+            let s = fine_tune(&plan.recipe, false, true, &DeviceChoice::Auto.open()?)?;
             let json = serde_json::to_string_pretty(&s.eval).expect("eval serializes");
             crate::fsutil::write_atomic(&eval_file, json.as_bytes())
         },

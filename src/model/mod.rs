@@ -1,6 +1,7 @@
 //! SmolVLM (Idefics3) in candle: one implementation for training and inference.
 
 pub mod config;
+pub mod device;
 pub mod fused;
 pub mod generate;
 pub mod hub;
@@ -17,6 +18,7 @@ pub mod text;
 pub mod vision;
 
 pub use config::{Idefics3Config, TextConfig, VisionConfig};
+pub use device::{DeviceArg, DeviceChoice};
 pub use ops::Mode;
 pub use smolvlm::SmolVlm;
 

@@ -132,6 +132,8 @@ impl VisionTower {
 
     /// `pixel_values` (n_tiles, 3, S, S) -> last hidden state (n_tiles, patches, hidden).
     pub fn forward(&self, pixel_values: &Tensor, mode: Mode) -> Result<Tensor> {
+        // The processor's pixels are on the CPU; the weights may be on a GPU.
+        let pixel_values = &pixel_values.to_device(self.patch_w.device())?;
         let (n, c, hgt, wid) = pixel_values.dims4()?;
         let p = self.cfg.patch_size;
         if hgt % p != 0 || wid % p != 0 {

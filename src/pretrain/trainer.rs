@@ -165,9 +165,14 @@ impl PoolOrder {
     }
 }
 
-/// Runs `recipe`; with `resume`, continues from the newest checkpoint in its output folder.
-pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result<PretrainSummary> {
-    let dev = Device::Cpu;
+/// Runs `recipe` on `dev`; with `resume`, continues from the newest checkpoint in its output
+/// folder.
+pub fn pretrain(
+    recipe: &PretrainRecipe,
+    resume: bool,
+    progress: bool,
+    dev: &Device,
+) -> Result<PretrainSummary> {
     let out = &recipe.output;
     if !resume && out.join("metrics.jsonl").exists() {
         return Err(Error::NotEmpty(out.clone()));
@@ -193,7 +198,7 @@ pub fn pretrain(recipe: &PretrainRecipe, resume: bool, progress: bool) -> Result
         .map(|k| scene_of(recipe.eval_seed, k))
         .collect::<Result<_>>()?;
     // The loader refuses a config whose model_type is not idefics3.
-    let (lm, vars) = LoadedModel::load_trainable(&recipe.base_model, &dev)?;
+    let (lm, vars) = LoadedModel::load_trainable(&recipe.base_model, dev)?;
     let parameters = vars.iter().map(|(_, v)| v.elem_count()).sum();
     let plain: Vec<Var> = vars.iter().map(|(_, v)| v.clone()).collect();
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
@@ -372,7 +377,7 @@ fn load_weights(path: &Path, vars: &[(String, Var)]) -> Result<()> {
             name: name.clone(),
             msg: "missing".into(),
         })?;
-        var.set(t)?;
+        var.set(&t.to_device(var.device())?)?;
     }
     Ok(())
 }

@@ -22,7 +22,8 @@ use crate::{Error, Result};
 use clap::ValueEnum;
 use std::path::{Path, PathBuf};
 
-/// How an engine runs. Everything but `n_ctx` and `max_new_tokens` applies to llama.cpp only.
+/// How an engine runs. Everything but `n_ctx`, `max_new_tokens` and `device` applies to
+/// llama.cpp only; `device` to candle only.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EngineOptions {
     /// Positions per frame: image + prompt + answer (the paper's 512).
@@ -50,6 +51,8 @@ pub struct EngineOptions {
     pub image_embeddings: Option<ImageEmbeddingCache>,
     /// A LoRA adapter GGUF (`litevla export-adapter`) applied over the text weights.
     pub lora: Option<RuntimeLora>,
+    /// Where the candle engine runs (a checkpoint policy: validate's reference, sim, infer).
+    pub device: crate::model::DeviceChoice,
 }
 
 impl Default for EngineOptions {
@@ -65,6 +68,7 @@ impl Default for EngineOptions {
             reuse_tile_embedding: true,
             image_embeddings: None,
             lora: None,
+            device: crate::model::DeviceChoice::Auto,
         }
     }
 }
@@ -203,7 +207,7 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
             spec.model
         )));
     }
-    let mut lm = LoadedModel::load(&spec.model, &candle_device())?;
+    let mut lm = LoadedModel::load(&spec.model, &spec.engine.device.open()?)?;
     if let Some(dir) = &spec.adapter {
         LoraAdapter::load(&mut lm.model, dir)?;
     }
@@ -214,20 +218,6 @@ pub fn open_policy(spec: &PolicySpec) -> Result<Box<dyn Policy + Send>> {
     let policy = CandlePolicy::new(lm, &contract)?
         .with_limits(spec.engine.n_ctx as usize, spec.engine.max_new_tokens)?;
     Ok(Box::new(policy))
-}
-
-/// GPU 0 for the candle reference when built with `candle-cuda` and it answers, else the CPU
-/// (saying why, so a GPU build that falls back is not silently slow).
-fn candle_device() -> candle_core::Device {
-    #[cfg(feature = "candle-cuda")]
-    match candle_core::Device::new_cuda(0) {
-        Ok(d) => return d,
-        Err(e) => tracing::warn!(
-            "this litevla was built with candle-cuda, but CUDA device 0 is not usable ({e}): \
-             the candle reference runs on the CPU"
-        ),
-    }
-    candle_core::Device::Cpu
 }
 
 /// The checkpoint's and the adapter's contract files; when both exist they must agree.

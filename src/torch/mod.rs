@@ -43,6 +43,7 @@ pub fn fine_tune(
     recipe: &Recipe,
     resume: bool,
     progress: bool,
+    device: &candle_core::Device,
     opts: &TorchOptions,
     stage: Stage,
 ) -> Result<TorchRun> {
@@ -51,7 +52,8 @@ pub fn fine_tune(
     if stage == Stage::All {
         launch::check_python(&opts.python)?;
     }
-    let setup = Setup::new(recipe, resume || stage == Stage::Finish)?;
+    // `device` is where litevla evaluates the adapter; the ranks take Accelerate's device.
+    let setup = Setup::new(recipe, resume || stage == Stage::Finish, device)?;
     if setup.level != Cached::Connector {
         return Err(Error::Config {
             path: "recipe lora.targets".into(),

@@ -43,6 +43,8 @@ pub struct BenchTrainOptions {
     pub script: PathBuf,
     /// Folder for the step inputs handed to the script.
     pub work_dir: PathBuf,
+    /// Where candle runs; the PyTorch step runs on the same device.
+    pub device: crate::model::DeviceChoice,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -92,7 +94,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
         ));
     }
     let recipe = Recipe::parse(&opts.recipe, &opts.recipe_origin, &[])?;
-    let dev = Device::Cpu;
+    let dev = opts.device.open()?;
     let mut lm = LoadedModel::load(&opts.model, &dev)?;
     let img = crate::model::image::pattern_frame(lm.processor.tile_size() as u32);
     let instruction = "drive to the red cube";
@@ -110,6 +112,8 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
         .map(|_| {
             let t0 = Instant::now();
             lm.model.frame_features(&enc.pixels, Mode::Infer)?;
+            // A GPU's kernels return before they ran.
+            dev.synchronize()?;
             Ok(t0.elapsed().as_secs_f64())
         })
         .collect::<Result<Vec<_>>>()?;
@@ -167,6 +171,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
                 let (mut g, loss) = accumulated_grads(lm, &vars, &[vec![&ex]], Cached::Connector)?;
                 clip(&mut g, recipe.optimizer.max_grad_norm)?;
                 opt.step(&vars, &g, recipe.optimizer.lr, &recipe.optimizer)?;
+                dev.synchronize()?;
                 let dt = t0.elapsed().as_secs_f64();
                 if i == 0 {
                     first_loss = loss;
@@ -210,6 +215,7 @@ pub fn bench_train(opts: &BenchTrainOptions, progress: &ProgressBar) -> Result<B
                 &recipe,
                 &targets,
                 threads,
+                &dev,
             )?)
         }
     };
@@ -238,6 +244,7 @@ fn run_torch(
     recipe: &Recipe,
     targets: &TargetModules,
     threads: usize,
+    dev: &Device,
 ) -> Result<serde_json::Value> {
     std::fs::create_dir_all(&opts.work_dir).map_err(|e| Error::io(&opts.work_dir, e))?;
     let inputs = opts.work_dir.join("step.safetensors");
@@ -263,6 +270,8 @@ fn run_torch(
         "target_modules": targets,
         "lr": o.lr, "beta1": o.beta1, "beta2": o.beta2, "eps": o.eps,
         "weight_decay": o.weight_decay, "max_grad_norm": o.max_grad_norm,
+        // PyTorch's name for the same device: "cpu" or "cuda:N".
+        "device": crate::model::device::label(dev),
     });
     let settings_path = opts.work_dir.join("step.json");
     crate::fsutil::write_atomic(&settings_path, settings.to_string().as_bytes())?;

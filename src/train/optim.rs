@@ -64,7 +64,8 @@ impl AdamW {
                         slot.dims()
                     );
                 }
-                *slot = s.clone();
+                // Checkpoints are read on the CPU; the moments live where the vars do.
+                *slot = s.to_device(slot.device())?;
             }
         }
         self.t = t;

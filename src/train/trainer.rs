@@ -135,7 +135,7 @@ pub(crate) struct Setup {
 impl Setup {
     /// Everything that can be wrong with the inputs is checked here, before any compute; the
     /// output folder must not hold a run unless `resume`.
-    pub(crate) fn new(recipe: &Recipe, resume: bool) -> Result<Self> {
+    pub(crate) fn new(recipe: &Recipe, resume: bool, device: &Device) -> Result<Self> {
         let out = &recipe.output;
         if !resume && out.join("metrics.jsonl").exists() {
             return Err(Error::NotEmpty(out.clone()));
@@ -158,7 +158,7 @@ impl Setup {
             });
         }
         // The loader refuses a config whose model_type is not idefics3.
-        let mut lm = LoadedModel::load(&recipe.base_model, &Device::Cpu)?;
+        let mut lm = LoadedModel::load(&recipe.base_model, device)?;
         let ds = Dataset::open(&recipe.dataset)?;
         let stats = ActionStats::compute(&ds, Split::Train)?;
         let contract = ActionContract::build(
@@ -252,10 +252,16 @@ pub(crate) fn total_steps(recipe: &Recipe, n_train: usize, world: usize) -> u64 
     }
 }
 
-/// Runs `recipe`; with `resume`, continues from the newest checkpoint in its output folder.
-pub fn fine_tune(recipe: &Recipe, resume: bool, progress: bool) -> Result<RunSummary> {
+/// Runs `recipe` on `device`; with `resume`, continues from the newest checkpoint in its
+/// output folder.
+pub fn fine_tune(
+    recipe: &Recipe,
+    resume: bool,
+    progress: bool,
+    device: &Device,
+) -> Result<RunSummary> {
     let out = &recipe.output;
-    let setup = Setup::new(recipe, resume)?;
+    let setup = Setup::new(recipe, resume, device)?;
     let (lm, adapter, contract, level) = (&setup.lm, &setup.adapter, &setup.contract, setup.level);
     let vars = adapter.vars();
 
@@ -396,7 +402,7 @@ fn prepare(
                 let f = match level {
                     Cached::Connector => lm.model.image_features(&tiles, Mode::Infer)?,
                     Cached::Tower => lm.model.vision.forward(&tiles, Mode::Infer)?,
-                    Cached::Pixels => tiles,
+                    Cached::Pixels => tiles.to_device(lm.model.text.device())?,
                 }
                 .detach();
                 cache.computed += 1;
@@ -608,6 +614,8 @@ fn evaluate(
         let refs: Vec<&Example> = chunk.iter().collect();
         let (all, targets) = batch_logits(lm, &refs, Mode::Infer, level)?;
         let nll = token_nll(&all, &targets)?.to_vec1::<f32>()?;
+        // Read row by row below: one copy off a GPU, not one per target position.
+        let all = all.to_device(&Device::Cpu)?;
         let mut row = 0;
         for ex in chunk {
             let logits = all.narrow(0, row, ex.n_target)?;
@@ -680,7 +688,7 @@ pub(crate) fn restore_adapter(dir: &Path, adapter: &LoraAdapter) -> Result<()> {
                 name: name.clone(),
                 msg: "missing".into(),
             })?;
-            var.set(saved)?;
+            var.set(&saved.to_device(var.device())?)?;
         }
     }
     Ok(())

@@ -139,3 +139,22 @@ pub fn python() -> Option<String> {
     eprintln!("reference check with {py}");
     Some(py)
 }
+
+/// The same reference checks' second interpreter, the newest transformers 5.x over the same
+/// torch (tests/fixtures/transformers5-venv.sh, which .ci/run runs): `$LITEVLA_PYTHON5`. Under
+/// CI with the reference checks on, its absence fails the test.
+pub fn python5() -> Option<String> {
+    python()?;
+    match std::env::var("LITEVLA_PYTHON5") {
+        Ok(py) if Path::new(&py).exists() => Some(py),
+        got => {
+            assert!(
+                !super::ci(),
+                "CI=true without LITEVLA_PYTHON5 ({got:?}): the transformers 5.x check would be \
+                 skipped (.ci/run makes it with tests/fixtures/transformers5-venv.sh)"
+            );
+            eprintln!("transformers 5.x check skipped: set LITEVLA_PYTHON5");
+            None
+        }
+    }
+}
