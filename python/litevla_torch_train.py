@@ -138,6 +138,13 @@ def text_hidden(model, ids, features):
     return model(input_ids=ids, use_cache=False, **kw).last_hidden_state
 
 
+def adamw(params, c):
+    """torch's AdamW with a litevla recipe's [optimizer] settings (lr, beta1, beta2, eps,
+    weight_decay)."""
+    betas = (c["beta1"], c["beta2"])
+    return torch.optim.AdamW(params, lr=c["lr"], betas=betas, eps=c["eps"], weight_decay=c["weight_decay"])
+
+
 def frame_features(inner, pixels, slots):
     """The connector's output for every image slot of a frame (one tile serves every slot of a
     1x1 grid, as litevla's `fill_slots` does)."""
@@ -254,13 +261,7 @@ def main():
     opt_cfg = m["optimizer"]
     model = TargetLoss(peft)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(
-        params,
-        lr=opt_cfg["lr"],
-        betas=(opt_cfg["beta1"], opt_cfg["beta2"]),
-        eps=opt_cfg["eps"],
-        weight_decay=opt_cfg["weight_decay"],
-    )
+    opt = adamw(params, opt_cfg)
 
     start, losses = 0, []
     if args.resume:

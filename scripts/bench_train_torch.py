@@ -30,9 +30,9 @@ from peft import LoraConfig, get_peft_model
 from safetensors.torch import load_file
 from transformers import Idefics3ForConditionalGeneration
 
-# The torch engine's transformers 4.x / 5.x shims, so both run the model the same way.
+# The torch engine's transformers 4.x / 5.x shims and optimizer, so both run the same step.
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python"))
-from litevla_torch_train import DTYPE_KW, image_features, text_hidden  # noqa: E402
+from litevla_torch_train import DTYPE_KW, adamw, image_features, text_hidden  # noqa: E402
 
 
 def peak_rss():
@@ -95,13 +95,7 @@ def main():
     if ours is not None:
         vision_diff = (features.reshape(ours.shape) - ours).abs().max().item()
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(
-        params,
-        lr=s["lr"],
-        betas=(s["beta1"], s["beta2"]),
-        eps=s["eps"],
-        weight_decay=s["weight_decay"],
-    )
+    opt = adamw(params, s)
     target = ids[0, n_prompt:]
 
     def step():
