@@ -69,7 +69,8 @@ done
 t2=$(date +%s)
 echo "== --device cuda, candle-cuda build"
 refusal_rc=0
-frame=$(find "$d/data/demo/images" -name '*.png' | sort | head -1)
+# Any frame will do (a `| head -1` here would end the script: SIGPIPE under pipefail).
+frame=$(find "$d/data/demo/images" -name '*.png' -print -quit)
 "$cuda" infer --model "$d/checkpoints/demo-merged" --image "$frame" \
     --instruction "drive to the red cube" --device cuda > "$work/refusal.stdout" \
     2> "$work/refusal.stderr" || refusal_rc=$?
