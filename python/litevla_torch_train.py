@@ -40,12 +40,16 @@ from peft import PeftModel, set_peft_model_state_dict
 from safetensors.torch import load_file
 from transformers import Idefics3ForConditionalGeneration
 from transformers.modeling_outputs import BaseModelOutputWithPooling
+from transformers.models.idefics3.modeling_idefics3 import Idefics3Model
 
 CHECKPOINT_PREFIX = "checkpoint-"
 PLAN_FORMAT = 1
 # Runs on transformers 4.x (requirements.txt's 4.54.1) and 5.x, which renamed from_pretrained's
 # `torch_dtype` to `dtype` (4.54 knows only the old name).
 DTYPE_KW = "dtype" if int(transformers.__version__.split(".")[0]) >= 5 else "torch_dtype"
+# 5.x replaced the text model's `image_hidden_states` with `mm_encoder_outputs`; asked once here,
+# not on every step.
+TAKES_IMAGE_HIDDEN_STATES = "image_hidden_states" in inspect.signature(Idefics3Model.forward).parameters
 
 
 def fail(msg):
@@ -128,10 +132,10 @@ def image_features(model, pixels):
 
 
 def text_hidden(model, ids, features):
-    """The text model's last hidden states with `features` in the image slots. 5.x replaced
-    forward's `image_hidden_states` with `mm_encoder_outputs` (get_image_features' output, of
-    which it reads pooler_output); the old keyword lands in its **kwargs, silently unused."""
-    if "image_hidden_states" in inspect.signature(model.forward).parameters:
+    """The text model's last hidden states with `features` in the image slots. 5.x takes them as
+    `mm_encoder_outputs` (get_image_features' output, of which it reads pooler_output); the old
+    keyword lands in its **kwargs, silently unused."""
+    if TAKES_IMAGE_HIDDEN_STATES:
         kw = {"image_hidden_states": features}
     else:
         kw = {"mm_encoder_outputs": {"image": BaseModelOutputWithPooling(pooler_output=features)}}

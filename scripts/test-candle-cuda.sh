@@ -118,13 +118,11 @@ if not gpu:
 subprocess.run([sys.executable, "scripts/compare_validates.py", work, "cpu", "cuda",
                 f"{work}/validates.json"])
 out["validate"] = json.load(open(f"{work}/validates.json"))
-sys.path.insert(0, "scripts")
-from compare_validates import load  # noqa: E402
-
 for q in ("f32", "q4_k_m"):
     # Both builds run llama.cpp's CPU code: the candidate's answers too must be equal.
-    if load(work, "cpu", q) != load(work, "cuda", q) and not gpu:
-        problems.append(f"the {q} validate reports differ")
+    differ = out["validate"][q]["differing_fields"]
+    if differ and not gpu:
+        problems.append(f"the {q} validate reports differ in {differ}")
 out["problems"] = problems
 json.dump(out, open(f"{work}/candle-cuda.json", "w"), indent=2)
 print(json.dumps(out, indent=2))

@@ -39,7 +39,7 @@ pub struct BenchTrainArgs {
     /// Write the full report (per-step times) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Where candle's step runs; the PyTorch step runs on the same device.
+    // Where candle's step runs; the PyTorch step runs on the same device.
     #[command(flatten)]
     pub device: crate::model::DeviceArg,
 }

@@ -19,7 +19,7 @@ pub struct FineTuneArgs {
     /// `candle` trains here; `torch` runs the same recipe on PyTorch DDP (docs/torch.md).
     #[arg(long, value_enum, default_value_t = Engine::Candle)]
     pub engine: Engine,
-    /// Where candle trains (the torch engine: where litevla evaluates its adapter).
+    // Where candle trains; with the torch engine, where litevla evaluates its adapter.
     #[command(flatten)]
     pub device: crate::model::DeviceArg,
     #[command(flatten)]

@@ -88,7 +88,7 @@ pub struct EngineArgs {
     /// The adapter's scale (1: as trained).
     #[arg(long, default_value_t = 1.0, requires = "lora")]
     pub lora_scale: f32,
-    /// Where a checkpoint policy (the candle engine) runs.
+    // Where a checkpoint policy (the candle engine) runs.
     #[command(flatten)]
     pub device: crate::model::DeviceArg,
 }

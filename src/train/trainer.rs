@@ -402,7 +402,7 @@ fn prepare(
                 let f = match level {
                     Cached::Connector => lm.model.image_features(&tiles, Mode::Infer)?,
                     Cached::Tower => lm.model.vision.forward(&tiles, Mode::Infer)?,
-                    Cached::Pixels => tiles.to_device(lm.model.text.device())?,
+                    Cached::Pixels => tiles,
                 }
                 .detach();
                 cache.computed += 1;
