@@ -246,6 +246,67 @@ fn quick_demo_runs_every_stage_and_reports_the_table() {
     pages_open_in_a_browser(out);
 }
 
+/// `--dagger-rounds 1` on the shared run: round 0 is the fine-tune the run made (the same
+/// adapter, under its round's name), its merged policy drives two new worlds, and the last
+/// fine-tune trains on the demonstrations plus those runs, which everything after it reads.
+#[test]
+fn a_dagger_round_fine_tunes_again_on_the_policys_runs_labelled_by_the_expert() {
+    in_place(|out| {
+        let first = json(&out.join("demo.json"));
+        let run = litevla(&[
+            "demo",
+            "--quick",
+            "--scaffold",
+            "--out",
+            out.to_str().unwrap(),
+            "--dagger-rounds",
+            "1",
+            "--dagger-runs",
+            "2",
+        ]);
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        // The gate judges the new policy: a verdict either way, never a failure to run.
+        assert!(matches!(run.status.code(), Some(0 | 1)), "{stderr}");
+        let m = json(&out.join("demo.json"));
+        assert_eq!(
+            stage_names(&m)[..7],
+            [
+                "scaffold",
+                "synthesize",
+                "fine-tune round 0",
+                "merge round 0",
+                "dagger round 1",
+                "fine-tune",
+                "merge"
+            ]
+        );
+        assert_eq!(stage(&m, "synthesize")["skipped"], true);
+        assert_eq!(
+            stage(&m, "fine-tune round 0")["outputs"]["checkpoints/demo-round0/adapter"],
+            stage(&first, "fine-tune")["outputs"]["checkpoints/demo/adapter"]
+        );
+        let dagger = stage(&m, "dagger round 1");
+        assert!(dagger["inputs"]
+            .get("checkpoints/demo-round0-merged")
+            .is_some());
+        let agg = &dagger["outputs"]["data/demo-dagger1"];
+        assert_eq!(&stage(&m, "fine-tune")["inputs"]["data/demo-dagger1"], agg);
+        assert_eq!(m["seeds"]["DAgger round 1 runs"]["master"], 4001);
+        assert_eq!(m["seeds"]["DAgger round 1 runs"]["count"], 2);
+        // The aggregate: the 16 demonstrations with their split, then the 2 runs in train.
+        let demos = litevla::data::Dataset::open(out.join("data/demo")).unwrap();
+        let ds = litevla::data::Dataset::open(out.join("data/demo-dagger1")).unwrap();
+        assert_eq!(ds.splits().val, demos.splits().val);
+        assert_eq!(ds.splits().train.len(), demos.splits().train.len() + 2);
+        assert!(ds.splits().train.contains(&16) && ds.splits().train.contains(&17));
+        assert!(
+            ds.manifest().source.contains("DAgger"),
+            "{}",
+            ds.manifest().source
+        );
+    });
+}
+
 /// Nothing changed: every stage is skipped and the outputs keep their hashes.
 #[test]
 fn an_unchanged_rerun_skips_every_stage() {
@@ -951,6 +1012,16 @@ fn pages_open_in_a_browser(out: &Path) {
             "{page}"
         );
     }
+    // The page leads with how the policies drive: the closed-loop sentence, the chart against
+    // latency, and the strip of one held-out run, before the table.
+    let front = &demo[..demo.find("Every policy").expect("the table's section")];
+    assert!(
+        front.contains("In closed loop on") && front.contains("<svg"),
+        "demo.html front: {front}"
+    );
+    let strip = json(&out.join("reports/sim/strip.json"));
+    let frames = strip["frames"].as_array().unwrap().len();
+    assert_eq!(front.matches("<div class=\"card\"><img").count(), frames);
     let Some(browser) = common::browser::chromium_or_skip() else {
         return;
     };

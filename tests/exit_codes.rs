@@ -94,6 +94,16 @@ fn missing_inputs_exit_2_naming_the_file() {
         vec!["bench", "--model", p(&gone), "--runs", "1", "--warmup", "0"],
         vec!["run", "--model", p(&gone), "--duration", "1"],
         vec!["data", "check", p(&gone)],
+        vec![
+            "data",
+            "synth",
+            "--dagger",
+            "no-such-policy",
+            "--from",
+            p(&gone),
+            "--out",
+            p(&t.path().join("agg")),
+        ],
     ] {
         let msg = expect(&args, 2);
         assert!(msg.contains(p(&gone)), "{args:?}: {msg}");
@@ -110,6 +120,10 @@ fn missing_inputs_exit_2_naming_the_file() {
 fn usage_errors_exit_2() {
     expect(&["validate", "--no-such-flag"], 2);
     expect(&["no-such-command"], 2);
+    // DAgger runs join a dataset, so --dagger needs --from (and the reverse).
+    let msg = expect(&["data", "synth", "--out", "x", "--dagger", "m"], 2);
+    assert!(msg.contains("--from"), "{msg}");
+    expect(&["data", "synth", "--out", "x", "--from", "d"], 2);
 }
 
 /// `--device` on every command that runs candle: a value that is no device, and (on a build

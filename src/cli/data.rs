@@ -56,6 +56,21 @@ pub struct SynthArgs {
     /// Replace an existing dataset at --out.
     #[arg(long)]
     overwrite: bool,
+    /// DAgger: this policy (checkpoint folder, Hub id or `.gguf` with its mmproj beside it)
+    /// drives --episodes new worlds (--seed) at zero latency and the expert labels every
+    /// state it reaches. --out gets --from's episodes, its split kept, then these runs in
+    /// train.
+    #[arg(long, value_name = "POLICY", requires = "from", conflicts_with_all = ["size", "val_fraction"])]
+    dagger: Option<String>,
+    /// The dataset the --dagger runs join; its world.toml is the runs' world unless --world.
+    #[arg(long, value_name = "DATA", requires = "dagger")]
+    from: Option<PathBuf>,
+    /// End a --dagger run that has not reached its goal after this many simulated seconds
+    /// [default: the world's max_episode_s].
+    #[arg(long, value_name = "S", requires = "dagger")]
+    max_run_s: Option<f32>,
+    #[command(flatten)]
+    engine: super::policy_args::EngineArgs,
 }
 
 #[derive(Debug, Args)]
@@ -111,6 +126,9 @@ fn bar(len: Option<u64>, what: &str, unit: &str) -> ProgressBar {
 
 fn synth(a: SynthArgs) -> anyhow::Result<ExitCode> {
     use crate::sim::synth::{synthesize, SynthOptions};
+    if let (Some(policy), Some(from)) = (&a.dagger, &a.from) {
+        return dagger(&a, policy, from);
+    }
     let mut sim = match &a.world {
         Some(p) => crate::sim::SimConfig::load(p)?,
         None => crate::sim::SimConfig::default(),
@@ -145,6 +163,52 @@ fn synth(a: SynthArgs) -> anyhow::Result<ExitCode> {
         secs,
         s.written.frames as f64 / secs,
         s.skipped
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn dagger(a: &SynthArgs, policy: &str, from: &std::path::Path) -> anyhow::Result<ExitCode> {
+    use crate::sim::dagger::{aggregate, DaggerOptions};
+    let ds = Dataset::open(from)?;
+    let sim = match &a.world {
+        Some(p) => crate::sim::SimConfig::load(p)?,
+        None => crate::sim::SimConfig::of_dataset(from, ds.manifest().camera.width)?,
+    };
+    let spec = crate::runtime::PolicySpec {
+        model: policy.to_string(),
+        engine: a.engine.options(),
+        ..Default::default()
+    };
+    let mut policy =
+        crate::runtime::open_policy(&spec).with_context(|| format!("loading policy {policy}"))?;
+    let opts = DaggerOptions {
+        episodes: a.episodes,
+        seed: a.seed,
+        sim,
+        max_run_s: a.max_run_s,
+        overwrite: a.overwrite,
+    };
+    let pb = bar(Some(a.episodes), "dagger", "runs");
+    let t0 = std::time::Instant::now();
+    let s = aggregate(from, &a.out, policy.as_mut(), &opts, &pb)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    pb.finish_and_clear();
+    let w = &s.written;
+    println!(
+        "{}: {} episodes, {} frames ({} train / {} val episodes): {} episodes ({} frames) of {}, \
+         then {} policy runs ({} frames; {} reached the goal) in {:.1} s",
+        w.dir.display(),
+        w.episodes,
+        w.frames,
+        w.splits.train.len(),
+        w.splits.val.len(),
+        s.copied_episodes,
+        s.copied_frames,
+        from.display(),
+        a.episodes,
+        w.frames - s.copied_frames,
+        s.succeeded,
+        t0.elapsed().as_secs_f64()
     );
     Ok(ExitCode::SUCCESS)
 }

@@ -44,6 +44,14 @@ pub struct DemoArgs {
     /// committed base; with --scaffold or --base, the embedded recipes/demo-world.toml].
     #[arg(long, value_name = "FILE")]
     pub world: Option<PathBuf>,
+    /// DAgger rounds after the first fine-tune: the merged policy drives --dagger-runs new
+    /// worlds, the expert labels every state it reached, and the fine-tune runs again on the
+    /// demonstrations plus those runs [default: 1 on the committed base without --quick, else 0].
+    #[arg(long, value_name = "N")]
+    pub dagger_rounds: Option<u64>,
+    /// Policy runs per DAgger round.
+    #[arg(long, value_name = "N", default_value_t = STEER_DAGGER_RUNS)]
+    pub dagger_runs: u64,
 }
 
 /// The steering route's defaults, files of the clone the binary was built from: the committed
@@ -54,6 +62,9 @@ const STEER_RECIPE: &str = "recipes/demo-steer.toml";
 const STEER_WORLD: &str = "recipes/demo-steer-world.toml";
 /// LoRA steps of the steering route at both sizes (docs/demo.md, "The steering route").
 const STEER_TRAIN_STEPS: u64 = 600;
+/// The steering route's DAgger round at full size (docs/demo.md, "DAgger").
+const STEER_DAGGER_ROUNDS: u64 = 1;
+const STEER_DAGGER_RUNS: u64 = 20;
 
 pub fn run(a: DemoArgs) -> anyhow::Result<ExitCode> {
     let sized = DemoOptions::new(a.out.clone(), a.quick, a.force);
@@ -81,8 +92,15 @@ pub fn run(a: DemoArgs) -> anyhow::Result<ExitCode> {
             a.train_steps.unwrap_or(sized.train_steps),
         )
     };
+    let steer_rounds = if steer && !a.quick {
+        STEER_DAGGER_ROUNDS
+    } else {
+        0
+    };
     let opts = DemoOptions {
         train_steps,
+        dagger_rounds: a.dagger_rounds.unwrap_or(steer_rounds),
+        dagger_runs: a.dagger_runs,
         pretrain_steps: a.pretrain_steps,
         base,
         recipe,

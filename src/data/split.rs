@@ -52,6 +52,22 @@ impl Splits {
         }
     }
 
+    /// `val` (those of them present) held out and every other episode in train: an aggregate
+    /// keeps its source's validation episodes. `seed` is the source's; the fraction is the one
+    /// that results.
+    pub fn with_val(episodes: &[u64], val: &[u64], seed: u64) -> Self {
+        let mut train = episodes.to_vec();
+        train.sort_unstable();
+        train.dedup();
+        let (val, train): (Vec<u64>, Vec<u64>) = train.into_iter().partition(|e| val.contains(e));
+        Splits {
+            seed,
+            val_fraction: val.len() as f32 / (val.len() + train.len()).max(1) as f32,
+            train,
+            val,
+        }
+    }
+
     /// Whether `episode` belongs to `split`.
     pub fn contains(&self, split: Split, episode: u64) -> bool {
         match split {

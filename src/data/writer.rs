@@ -198,7 +198,23 @@ impl DatasetWriter {
     }
 
     /// Writes the manifest and the split, then moves the dataset into place.
-    pub fn finish(mut self) -> Result<WriteSummary> {
+    pub fn finish(self) -> Result<WriteSummary> {
+        let splits = Splits::make(
+            &self.episodes,
+            self.options.split_seed,
+            self.options.val_fraction,
+        );
+        self.finish_with(splits)
+    }
+
+    /// [`DatasetWriter::finish`] with `val` as the validation episodes instead of a drawn
+    /// split (an aggregate keeps its source's; the options' seed is recorded).
+    pub fn finish_keeping_val(self, val: &[u64]) -> Result<WriteSummary> {
+        let splits = Splits::with_val(&self.episodes, val, self.options.split_seed);
+        self.finish_with(splits)
+    }
+
+    fn finish_with(mut self, splits: Splits) -> Result<WriteSummary> {
         if self.count == 0 {
             return Err(Error::Dataset {
                 location: self.dest.display().to_string(),
@@ -213,11 +229,6 @@ impl DatasetWriter {
             .into_inner()
             .map_err(|e| Error::io(&frames_path, e.into_error()))?;
         file.sync_all().map_err(|e| Error::io(&frames_path, e))?;
-        let splits = Splits::make(
-            &self.episodes,
-            self.options.split_seed,
-            self.options.val_fraction,
-        );
         for (name, text) in [
             (SPLITS_FILE, splits.to_json()),
             (MANIFEST_FILE, self.manifest.to_json()),

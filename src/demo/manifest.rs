@@ -32,6 +32,13 @@ pub struct DemoOptions {
     #[serde(default)]
     pub world: Option<PathBuf>,
     pub train_steps: u64,
+    /// DAgger rounds after the first fine-tune: each runs the last merged policy on
+    /// `dagger_runs` new worlds, adds the expert's labels along those runs to the data and
+    /// fine-tunes again from the base (docs/demo.md, "DAgger").
+    #[serde(default)]
+    pub dagger_rounds: u64,
+    #[serde(default)]
+    pub dagger_runs: u64,
     pub sim_episodes: u64,
     pub sim_latencies_ms: Vec<u64>,
     pub bench_runs: usize,
@@ -50,6 +57,8 @@ impl DemoOptions {
                 recipe: None,
                 world: None,
                 train_steps: 80,
+                dagger_rounds: 0,
+                dagger_runs: 0,
                 sim_episodes: 2,
                 sim_latencies_ms: vec![0, 500],
                 bench_runs: 5,
@@ -65,7 +74,10 @@ impl DemoOptions {
                 recipe: None,
                 world: None,
                 train_steps: 200,
-                sim_episodes: 10,
+                dagger_rounds: 0,
+                dagger_runs: 0,
+                // The goals are judged on at least 30 held-out episodes (21 go-to, 9 stop).
+                sim_episodes: 30,
                 sim_latencies_ms: vec![0, 150, 500, 1000],
                 bench_runs: 30,
             }
@@ -129,6 +141,9 @@ pub struct TableRow {
     pub gate: Option<bool>,
     /// Success at 0 ms injected latency in closed loop.
     pub sim_success: Option<f64>,
+    /// The closed loop at 0 ms in full (go-to and stop counts).
+    #[serde(default)]
+    pub sim: Option<crate::sim::EvalSummary>,
     pub latency_ms: Option<f64>,
     pub bytes: Option<u64>,
 }

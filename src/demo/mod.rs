@@ -10,11 +10,13 @@ mod manifest;
 mod plan;
 mod runner;
 mod stages;
+mod strip;
 mod table;
 
 pub use manifest::{DemoOptions, RunManifest, SeedSet, StageRecord, TableRow};
 pub use plan::DEMO_WORLD;
-pub use table::{markdown, page};
+pub use table::markdown;
+use table::page;
 
 use crate::export::Quant;
 use crate::{Error, Result};
@@ -107,6 +109,10 @@ pub fn run_demo(opts: &DemoOptions, multi: &MultiProgress) -> Result<RunManifest
         p.reports.join("bench.html"),
         "bench: latency of the Q4_K_M policy".into(),
     ));
-    page(&r.manifest, out, &stage_pages).write(&out.join("demo.html"))?;
+    let front = table::Front {
+        chart_svg: std::fs::read_to_string(sim_dir.join("success_vs_latency.svg")).ok(),
+        strip: strip::cards(&sim_dir)?,
+    };
+    page(&r.manifest, out, &stage_pages, &front).write(&out.join("demo.html"))?;
     Ok(r.manifest)
 }

@@ -19,6 +19,23 @@ pub const DEMO_WORLD: &str = include_str!("../../recipes/demo-world.toml");
 /// Closed-loop worlds: not the demonstrations' (synthesized with seed 0).
 pub(super) const SIM_SEED: u64 = 1000;
 
+/// Master seed of DAgger round k's worlds is this plus k (apart from the demonstrations',
+/// the closed loop's and the committed base's pretraining scenes, 2000 and 3000).
+pub(super) const DAGGER_SEED: u64 = 4000;
+
+/// A DAgger run's limit in simulated seconds (the expert needs about 7 s on the demo world).
+pub(super) const DAGGER_RUN_S: f32 = 15.0;
+
+/// One fine-tune and its merge. Round 0 trains on the demonstrations; round k > 0 on round
+/// k - 1's data plus the expert's labels along round k - 1's policy's runs (DAgger). The last
+/// round writes `Paths::run` and `Paths::merged`, which everything after it reads.
+pub(super) struct Round {
+    pub data: PathBuf,
+    pub run: PathBuf,
+    pub merged: PathBuf,
+    pub recipe: Recipe,
+}
+
 /// Where each stage writes, under the demo's output folder.
 pub(super) struct Paths {
     pub base: PathBuf,
@@ -38,7 +55,8 @@ pub(super) struct Plan<'a> {
     /// The fine-tune's base: the given checkpoint, the pretrained scaffold, or the scaffold.
     pub pretrained: PathBuf,
     pub pre_recipe: PretrainRecipe,
-    pub recipe: Recipe,
+    /// The fine-tunes, in order (one without DAgger).
+    pub rounds: Vec<Round>,
     pub world: SimConfig,
     pub thresholds: Thresholds,
     pub seeds: BTreeMap<String, SeedSet>,
@@ -83,20 +101,42 @@ impl<'a> Plan<'a> {
             "embedded pretrain recipe",
             &pre_sets,
         )?;
-        let sets = vec![
-            format!("base_model={:?}", pretrained.display().to_string()),
-            format!("dataset={:?}", paths.data.display().to_string()),
-            format!("output={:?}", paths.run.display().to_string()),
-            format!("train.max_steps={}", opts.train_steps),
-            format!("train.eval_every={}", opts.train_steps),
-            format!("train.checkpoint_every={}", opts.train_steps),
-        ];
         let (recipe_text, recipe_origin) = crate::fsutil::text_or_embedded(
             opts.recipe.as_deref(),
             crate::train::recipe::DEMO,
             "embedded demo recipe",
         )?;
-        let recipe = Recipe::parse(&recipe_text, &recipe_origin, &sets)?;
+        let rounds = (0..=opts.dagger_rounds)
+            .map(|k| {
+                let (run, merged) = if k == opts.dagger_rounds {
+                    (paths.run.clone(), paths.merged.clone())
+                } else {
+                    (
+                        out.join(format!("checkpoints/demo-round{k}")),
+                        out.join(format!("checkpoints/demo-round{k}-merged")),
+                    )
+                };
+                let data = match k {
+                    0 => paths.data.clone(),
+                    _ => out.join(format!("data/demo-dagger{k}")),
+                };
+                let sets = vec![
+                    format!("base_model={:?}", pretrained.display().to_string()),
+                    format!("dataset={:?}", data.display().to_string()),
+                    format!("output={:?}", run.display().to_string()),
+                    format!("train.max_steps={}", opts.train_steps),
+                    format!("train.eval_every={}", opts.train_steps),
+                    format!("train.checkpoint_every={}", opts.train_steps),
+                ];
+                let recipe = Recipe::parse(&recipe_text, &recipe_origin, &sets)?;
+                Ok(Round {
+                    data,
+                    run,
+                    merged,
+                    recipe,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
         let (world_text, world_origin) = crate::fsutil::text_or_embedded(
             opts.world.as_deref(),
             DEMO_WORLD,
@@ -104,14 +144,14 @@ impl<'a> Plan<'a> {
         )?;
         let world: SimConfig = toml::from_str(&world_text)
             .map_err(|e| Error::Invalid(format!("{world_origin}: {e}")))?;
-        let thresholds = recipe.validate.clone().unwrap_or_default();
+        let thresholds = rounds[0].recipe.validate.clone().unwrap_or_default();
         let mut plan = Plan {
             opts,
             paths,
             given,
             pretrained,
             pre_recipe,
-            recipe,
+            rounds,
             world,
             thresholds,
             seeds: BTreeMap::new(),
@@ -140,6 +180,15 @@ impl<'a> Plan<'a> {
                 },
             ),
         ]);
+        seeds.extend((1..=opts.dagger_rounds).map(|k| {
+            (
+                format!("DAgger round {k} runs"),
+                SeedSet {
+                    master: DAGGER_SEED + k,
+                    count: opts.dagger_runs,
+                },
+            )
+        }));
         // A given base made by `litevla pretrain` says which scenes it saw (summary.json
         // beside its model folder); the fine-tune's and closed loop's worlds must not be among
         // them.
@@ -179,12 +228,17 @@ impl<'a> Plan<'a> {
         Ok(seeds)
     }
 
+    /// The last fine-tune: the policy the exports and judging stages read.
+    pub fn last(&self) -> &Round {
+        self.rounds.last().expect("at least one round")
+    }
+
     /// The manifest this run starts from: what it runs with, no stage yet.
     pub fn manifest(&self) -> RunManifest {
         RunManifest {
             tool_version: env!("CARGO_PKG_VERSION").into(),
             machine: machine(),
-            recipe: toml::to_string(&self.recipe).expect("recipe serializes"),
+            recipe: toml::to_string(&self.last().recipe).expect("recipe serializes"),
             pretrain_recipe: if self.opts.pretrain_steps > 0 {
                 toml::to_string(&self.pre_recipe).expect("recipe serializes")
             } else {
@@ -250,6 +304,61 @@ mod tests {
         sets.insert("c".into(), set(1000, 3));
         let e = check_disjoint(&sets).unwrap_err().to_string();
         assert!(e.contains("b") && e.contains("c"), "{e}");
+    }
+
+    #[test]
+    fn dagger_rounds_chain_their_data_and_the_last_round_writes_what_the_judges_read() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut opts = DemoOptions::new(tmp.path().to_path_buf(), true, false);
+        opts.dagger_rounds = 2;
+        opts.dagger_runs = 7;
+        let plan = Plan::new(&opts).unwrap();
+        let rel = |p: &Path| p.strip_prefix(tmp.path()).unwrap().display().to_string();
+        let rounds: Vec<_> = plan
+            .rounds
+            .iter()
+            .map(|r| (rel(&r.data), rel(&r.run), rel(&r.merged)))
+            .collect();
+        let want = [
+            (
+                "data/demo",
+                "checkpoints/demo-round0",
+                "checkpoints/demo-round0-merged",
+            ),
+            (
+                "data/demo-dagger1",
+                "checkpoints/demo-round1",
+                "checkpoints/demo-round1-merged",
+            ),
+            (
+                "data/demo-dagger2",
+                "checkpoints/demo",
+                "checkpoints/demo-merged",
+            ),
+        ];
+        let want: Vec<_> = want
+            .iter()
+            .map(|&(d, r, m)| (d.to_string(), r.to_string(), m.to_string()))
+            .collect();
+        assert_eq!(rounds, want);
+        for r in &plan.rounds {
+            assert_eq!(r.recipe.dataset, r.data);
+            assert_eq!(r.recipe.output, r.run);
+        }
+        assert_eq!(plan.last().merged, plan.paths.merged);
+        assert_eq!(
+            plan.seeds["DAgger round 2 runs"],
+            SeedSet {
+                master: DAGGER_SEED + 2,
+                count: 7
+            }
+        );
+        // Without DAgger, one round: the demonstrations into the plain paths.
+        opts.dagger_rounds = 0;
+        let plan = Plan::new(&opts).unwrap();
+        assert_eq!(plan.rounds.len(), 1);
+        assert_eq!(plan.last().data, plan.paths.data);
+        assert!(!plan.seeds.keys().any(|k| k.starts_with("DAgger")));
     }
 
     #[test]

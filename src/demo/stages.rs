@@ -1,10 +1,12 @@
 //! The demo's stages, in order. The making stages (scaffold, pretrain, synthesize, fine-tune,
-//! merge, an export per quant) need only the plan; the judging stages (a validate per quant,
+//! merge, a DAgger round and its fine-tune and merge as asked, an export per quant) need only
+//! the plan; the judging stages (a validate per quant,
 //! the closed loop, the bench) read the dataset the making stages wrote, so they are listed
 //! once it exists.
 
-use super::plan::{Plan, SIM_SEED};
+use super::plan::{Plan, Round, DAGGER_RUN_S, DAGGER_SEED, SIM_SEED};
 use super::runner::Stage;
+use super::strip::write_strip;
 use crate::data::{Dataset, Split};
 use crate::export::{export, ExportOptions, Quant};
 use crate::model::merge::{merge, MergeOptions};
@@ -12,6 +14,7 @@ use crate::model::scaffold::{write_scaffold_with, InitScheme, Preset, WeightDtyp
 use crate::model::DeviceChoice;
 use crate::pretrain::pretrain;
 use crate::runtime::{open_policy, PolicySpec};
+use crate::sim::dagger::{aggregate, DaggerOptions};
 use crate::sim::eval::Sweep;
 use crate::sim::synth::{synthesize, SynthOptions};
 use crate::sim::{ConstantPolicy, ExpertPolicy};
@@ -24,6 +27,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub(super) const QUANTS: [Quant; 3] = [Quant::F32, Quant::Q8_0, Quant::Q4KM];
+
+/// The closed loop's rows for the learned policies (the expert's is "expert").
+pub(super) const FP32_ROW: &str = "fp32 (candle)";
+pub(super) const Q4_ROW: &str = "q4_k_m (llama.cpp)";
 
 /// The judging stages: a validate per quant, the closed loop and the bench.
 pub(super) const JUDGING_STAGES: usize = QUANTS.len() + 2;
@@ -124,46 +131,17 @@ pub(super) fn making<'a>(
             synthesize(&p.data, &o, &sbar).map(|_| ())
         },
     ));
-    let run = &p.run;
-    let (adapter, contract, eval_file) = (
-        run.join("adapter"),
-        run.join("contract.json"),
-        run.join("eval.json"),
-    );
-    stages.push(Stage::new(
-        "fine-tune",
-        toml::to_string(&plan.recipe).expect("recipe serializes"),
-        &[&plan.pretrained, &p.data],
-        &[&adapter, &contract, &eval_file.clone()],
-        move || {
-            if run.exists() {
-                std::fs::remove_dir_all(run).map_err(|e| Error::io(run, e))?;
-            }
-            let s = fine_tune(&plan.recipe, false, true, &DeviceChoice::Auto.open()?)?;
-            let json = serde_json::to_string_pretty(&s.eval).expect("eval serializes");
-            crate::fsutil::write_atomic(&eval_file, json.as_bytes())
-        },
-    ));
-    stages.push(Stage::new(
-        "merge",
-        "",
-        &[&plan.pretrained, &adapter.clone(), &contract.clone()],
-        &[&p.merged],
-        move || {
-            merge(
-                &MergeOptions {
-                    base: plan.pretrained.display().to_string(),
-                    adapter,
-                    out: p.merged.clone(),
-                    contract: Some(contract),
-                    no_contract: false,
-                    force: true,
-                },
-                &hidden(),
-            )
-            .map(|_| ())
-        },
-    ));
+    for (k, round) in plan.rounds.iter().enumerate() {
+        // The last round's stages keep the plain names (and paths) the rest of the demo reads.
+        let suffix = match k + 1 == plan.rounds.len() {
+            true => String::new(),
+            false => format!(" round {k}"),
+        };
+        if k > 0 {
+            stages.push(dagger(plan, k, multi));
+        }
+        stages.extend(fine_tune_and_merge(plan, round, &suffix));
+    }
     for q in QUANTS {
         let (text, mmproj) = &files[&q];
         stages.push(Stage::new(
@@ -191,6 +169,86 @@ pub(super) fn making<'a>(
         ));
     }
     stages
+}
+
+/// DAgger round `k`: round k - 1's merged policy drives new worlds, and its runs, labelled by
+/// the expert, join round k - 1's data as round k's.
+fn dagger<'a>(plan: &'a Plan<'a>, k: usize, multi: &'a MultiProgress) -> Stage<'a> {
+    let (prev, round) = (&plan.rounds[k - 1], &plan.rounds[k]);
+    let opts = DaggerOptions {
+        episodes: plan.opts.dagger_runs,
+        seed: DAGGER_SEED + k as u64,
+        sim: plan.world.clone(),
+        max_run_s: Some(DAGGER_RUN_S),
+        overwrite: true,
+    };
+    Stage::new(
+        format!("dagger round {k}"),
+        format!(
+            "{} runs of at most {DAGGER_RUN_S} s seed {}\n{}",
+            opts.episodes,
+            opts.seed,
+            plan.world.to_toml()
+        ),
+        &[&prev.merged, &prev.data],
+        &[&round.data],
+        move || {
+            let mut policy = open_policy(&PolicySpec {
+                model: prev.merged.display().to_string(),
+                ..Default::default()
+            })?;
+            let dbar = multi.add(crate::progress::bar(opts.episodes, "dagger", "runs"));
+            aggregate(&prev.data, &round.data, policy.as_mut(), &opts, &dbar)?;
+            dbar.finish_and_clear();
+            Ok(())
+        },
+    )
+}
+
+/// One round's fine-tune from the base and the merge of its adapter.
+fn fine_tune_and_merge<'a>(plan: &'a Plan<'a>, round: &'a Round, suffix: &str) -> [Stage<'a>; 2] {
+    let run = &round.run;
+    let (adapter, contract, eval_file) = (
+        run.join("adapter"),
+        run.join("contract.json"),
+        run.join("eval.json"),
+    );
+    [
+        Stage::new(
+            format!("fine-tune{suffix}"),
+            toml::to_string(&round.recipe).expect("recipe serializes"),
+            &[&plan.pretrained, &round.data],
+            &[&adapter, &contract, &eval_file.clone()],
+            move || {
+                if run.exists() {
+                    std::fs::remove_dir_all(run).map_err(|e| Error::io(run, e))?;
+                }
+                let s = fine_tune(&round.recipe, false, true, &DeviceChoice::Auto.open()?)?;
+                let json = serde_json::to_string_pretty(&s.eval).expect("eval serializes");
+                crate::fsutil::write_atomic(&eval_file, json.as_bytes())
+            },
+        ),
+        Stage::new(
+            format!("merge{suffix}"),
+            "",
+            &[&plan.pretrained, &adapter.clone(), &contract.clone()],
+            &[&round.merged],
+            move || {
+                merge(
+                    &MergeOptions {
+                        base: plan.pretrained.display().to_string(),
+                        adapter,
+                        out: round.merged.clone(),
+                        contract: Some(contract),
+                        no_contract: false,
+                        force: true,
+                    },
+                    &ProgressBar::hidden(),
+                )
+                .map(|_| ())
+            },
+        ),
+    ]
 }
 
 /// What the judging stages share: the held-out frames, the FP32 reference, and its answers
@@ -302,7 +360,7 @@ impl Judging {
             "sim",
             params,
             &[&p.merged, q4_text, q4_mmproj],
-            &[&sim_dir.join("sim.json")],
+            &[&sim_dir.join("sim.json"), &sim_dir.join("strip.json")],
             move || {
                 let world = &plan.world;
                 let sweep = Sweep {
@@ -319,20 +377,21 @@ impl Judging {
                 let mut rows = Vec::new();
                 sweep.run("expert", &mut ExpertPolicy::new(world), &sbar, &mut rows)?;
                 sweep.run(&constant_name, &mut constant, &sbar, &mut rows)?;
-                sweep.run(
-                    "fp32 (candle)",
-                    open_policy(&self.reference)?.as_mut(),
-                    &sbar,
-                    &mut rows,
-                )?;
-                sweep.run(
-                    "q4_k_m (llama.cpp)",
-                    open_policy(&q4_spec(q4_text, q4_mmproj))?.as_mut(),
-                    &sbar,
-                    &mut rows,
-                )?;
+                let mut fp32 = open_policy(&self.reference)?;
+                let mut q4 = open_policy(&q4_spec(q4_text, q4_mmproj))?;
+                sweep.run(FP32_ROW, fp32.as_mut(), &sbar, &mut rows)?;
+                sweep.run(Q4_ROW, q4.as_mut(), &sbar, &mut rows)?;
                 sbar.finish_and_clear();
-                sweep.write(&sim_dir, &rows).map(|_| ())
+                sweep.write(&sim_dir, &rows)?;
+                write_strip(
+                    &sim_dir,
+                    world,
+                    SIM_SEED,
+                    opts.sim_episodes,
+                    fp32.as_mut(),
+                    q4.as_mut(),
+                )
+                .map(|_| ())
             },
         ))
     }

@@ -2,8 +2,9 @@
 //! how fast, how big) and the Markdown and HTML pages that show it.
 
 use super::manifest::{read_json, RunManifest, TableRow};
+use super::strip::Strip;
 use crate::export::Quant;
-use crate::report::{Page, Tone};
+use crate::report::{arrows, Card, Page, Tone};
 use crate::sim::eval::SweepRow;
 use crate::validate::Report;
 use crate::Result;
@@ -21,11 +22,12 @@ pub(super) fn table(
     let reference = reports.get(&Quant::F32).and_then(|r| r.quality.first());
     let rows: Vec<SweepRow> = read_json(sim)?;
     let b: crate::runtime::bench::Summary = read_json(bench)?;
-    let success = |name: &str| {
+    let at_0 = |name: &str| {
         rows.iter()
             .find(|r| r.policy.starts_with(name) && r.latency_ms == Some(0))
-            .map(|r| r.summary.success_rate as f64)
+            .map(|r| r.summary.clone())
     };
+    let success = |name: &str| at_0(name).map(|s| s.success_rate as f64);
     let mut out = vec![
         TableRow {
             policy: "expert".into(),
@@ -36,6 +38,7 @@ pub(super) fn table(
             agreement_with_fp32: None,
             gate: None,
             sim_success: success("expert"),
+            sim: at_0("expert"),
             latency_ms: None,
             bytes: None,
         },
@@ -48,6 +51,7 @@ pub(super) fn table(
             agreement_with_fp32: None,
             gate: None,
             sim_success: success("constant"),
+            sim: at_0("constant"),
             latency_ms: None,
             bytes: None,
         },
@@ -61,6 +65,7 @@ pub(super) fn table(
             agreement_with_fp32: Some(1.0),
             gate: None,
             sim_success: success("fp32"),
+            sim: at_0("fp32"),
             latency_ms: None,
             bytes: None,
         },
@@ -78,11 +83,8 @@ pub(super) fn table(
             baseline_mae: None,
             agreement_with_fp32: Some(rep.drift.token_agreement),
             gate: Some(rep.verdict.pass),
-            sim_success: if *q == Quant::Q4KM {
-                success("q4_k_m")
-            } else {
-                None
-            },
+            sim_success: (*q == Quant::Q4KM).then(|| success("q4_k_m")).flatten(),
+            sim: (*q == Quant::Q4KM).then(|| at_0("q4_k_m")).flatten(),
             latency_ms: (*q == Quant::Q4KM).then_some(b.mean_ms),
             bytes: Some(bytes),
         });
@@ -112,7 +114,17 @@ fn row_cells(r: &TableRow) -> Vec<String> {
         mae,
         opt(r.agreement_with_fp32, |a| format!("{:.1} %", 100.0 * a)),
         opt(r.gate, |g| if g { "pass".into() } else { "fail".into() }),
-        opt(r.sim_success, |x| format!("{:.0} %", 100.0 * x)),
+        match (&r.sim, r.sim_success) {
+            (Some(s), _) => format!(
+                "{:.0} % (go-to {}/{}, stop {}/{})",
+                100.0 * s.success_rate,
+                s.goto_successes,
+                s.goto_episodes,
+                s.successes - s.goto_successes,
+                s.episodes - s.goto_episodes
+            ),
+            (None, x) => opt(x, |x| format!("{:.0} %", 100.0 * x)),
+        },
         opt(r.latency_ms, |x| format!("{x:.1} ms")),
         opt(r.bytes, |b| format!("{:.1} MB", b as f64 / 1e6)),
     ]
@@ -124,7 +136,7 @@ const TABLE_HEAD: [&str; 8] = [
     "MAE linear_x / angular_z (baseline)",
     "agreement with FP32",
     "drift gate",
-    "sim success @ 0 ms",
+    "closed loop @ 0 ms",
     "latency (mean)",
     "size",
 ];
@@ -160,9 +172,49 @@ pub fn markdown(m: &RunManifest) -> String {
     s
 }
 
-/// The demo's page: the gate's verdict, the table, the stages' times, and a link to every
-/// stage's own page (path, what it shows) that this run has, relative to `out`.
-pub fn page(m: &RunManifest, out: &Path, stage_pages: &[(PathBuf, String)]) -> Page {
+/// What the page shows above the table: how the policies drive, the closed loop against
+/// latency (the sim stage's chart) and the strip of one held-out run.
+pub(super) struct Front {
+    pub chart_svg: Option<String>,
+    pub strip: Option<(Strip, Vec<Card>)>,
+}
+
+/// "FP32 reaches 28 of 30 goals (go-to 19 of 21, stop 9 of 9), Q4_K_M 27, the expert 30": the
+/// closed loop at 0 ms from the table's rows.
+pub(super) fn driving_sentence(m: &RunManifest) -> Option<String> {
+    let sim = |prefix: &str| {
+        m.table
+            .iter()
+            .find(|r| r.policy.starts_with(prefix))
+            .and_then(|r| r.sim.clone())
+    };
+    let (fp32, q4, expert) = (sim("fp32")?, sim("q4_k_m")?, sim("expert")?);
+    Some(format!(
+        "In closed loop on {} held-out episodes at 0 ms, FP32 reaches {} of {} goals (go-to {} of {}, \
+         stop {} of {}), Q4_K_M {} (go-to {}), the expert {} (go-to {}).",
+        fp32.episodes,
+        fp32.successes,
+        fp32.episodes,
+        fp32.goto_successes,
+        fp32.goto_episodes,
+        fp32.successes - fp32.goto_successes,
+        fp32.episodes - fp32.goto_episodes,
+        q4.successes,
+        q4.goto_successes,
+        expert.successes,
+        expert.goto_successes
+    ))
+}
+
+/// The demo's page: the gate's verdict and how the policies drive, the closed loop against
+/// latency, a strip of one run, the table, the stages' times, and a link to every stage's own
+/// page (path, what it shows) that this run has, relative to `out`.
+pub(super) fn page(
+    m: &RunManifest,
+    out: &Path,
+    stage_pages: &[(PathBuf, String)],
+    front: &Front,
+) -> Page {
     let mut page = Page::new("litevla demo");
     let failed: Vec<&str> = m
         .table
@@ -175,6 +227,33 @@ pub fn page(m: &RunManifest, out: &Path, stage_pages: &[(PathBuf, String)]) -> P
         Some(false) => page.verdict(Tone::Fail, format!("the drift gate fails for {}", failed.join(", "))),
         None => page.verdict(Tone::Info, "the drift gate did not run"),
     };
+    if let Some(sentence) = driving_sentence(m) {
+        page.text(&sentence);
+    }
+    if let Some(svg) = &front.chart_svg {
+        page.chart(
+            svg,
+            "Closed-loop success of every policy at each injected latency (held-out episodes).",
+        );
+    }
+    if let Some((strip, cards)) = &front.strip {
+        page.section(&format!(
+            "One held-out run: \u{201c}{}\u{201d}, FP32 driving ({})",
+            strip.instruction,
+            if strip.success {
+                "reached the goal"
+            } else {
+                "did not reach the goal"
+            }
+        ));
+        page.key(&[
+            (arrows::TRUTH, "expert"),
+            (arrows::REFERENCE, "FP32 (what was done)"),
+            (arrows::CANDIDATE, "Q4_K_M on the same frame"),
+        ]);
+        page.cards(cards);
+    }
+    page.section("Every policy");
     page.table(
         &TABLE_HEAD,
         &m.table.iter().map(row_cells).collect::<Vec<_>>(),

@@ -44,6 +44,22 @@ pub const TRUTH: RGBColor = RGBColor(44, 160, 44);
 pub const REFERENCE: RGBColor = RGBColor(31, 119, 180);
 pub const CANDIDATE: RGBColor = RGBColor(214, 39, 40);
 
+/// The page's three arrows in their colours: what should be done (the demonstration or the
+/// expert), the reference's answer and the candidate's.
+pub fn compared(truth: Action, reference: Action, candidate: Action) -> [Arrow; 3] {
+    [
+        (truth, TRUTH),
+        (reference, REFERENCE),
+        (candidate, CANDIDATE),
+    ]
+    .map(|(action, color)| Arrow { action, color })
+}
+
+/// An action as a card line shows it.
+pub fn describe(a: &Action) -> String {
+    format!("{:.3} m/s, {:.3} rad/s", a.linear_x, a.angular_z)
+}
+
 /// Pixels of the path of `a`: from `base`, heading up, `len` pixels at the scale's full speed.
 fn path(a: &Action, s: Scale, base: (f64, f64), len: f64) -> Vec<(f64, f64)> {
     const STEPS: usize = 40;

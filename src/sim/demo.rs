@@ -1,5 +1,7 @@
-//! Expert demonstrations for the dataset writer: the expert's closed-loop run at zero
-//! latency (one decision per control period), rendered lazily frame by frame.
+//! Expert-labelled demonstrations for the dataset writer: a closed-loop run at zero latency (one
+//! decision per control period), rendered lazily frame by frame, each frame labelled with the
+//! expert's command at the state it shows. The run is the expert's own, or a learned policy's
+//! (DAgger: the expert labels the states the policy itself visits).
 
 use super::config::SimConfig;
 use super::episode::EpisodeSpec;
@@ -27,12 +29,13 @@ pub struct Step {
     pub state: RobotState,
     pub instruction: String,
     pub action: Action,
-    /// True on the last step: the expert stopped at the goal (or the episode timed out,
-    /// which [`ExpertDemo::success`] tells).
+    /// True on the last step: the run stopped at the goal (or the episode timed out, which
+    /// [`ExpertDemo::success`] tells).
     pub done: bool,
 }
 
-/// The expert's run on one episode; frames are rendered only when `steps` is iterated.
+/// A run on one episode and the expert's labels along it; frames are rendered only when `steps`
+/// is iterated.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExpertDemo {
     pub spec: EpisodeSpec,
@@ -51,7 +54,19 @@ impl ExpertDemo {
         Ok(ExpertDemo { spec, result })
     }
 
-    /// Whether the expert reached the goal; the writer should skip demos that did not.
+    /// `policy` drives at zero latency; [`ExpertDemo::steps`] labels the states it reached with the
+    /// expert's commands (one DAgger rollout).
+    pub fn relabel<P: SimPolicy + ?Sized>(
+        spec: EpisodeSpec,
+        cfg: &SimConfig,
+        policy: &mut P,
+    ) -> Result<Self> {
+        let result = run_episode(&spec, cfg, policy, Latency::Fixed(Duration::ZERO))?;
+        Ok(ExpertDemo { spec, result })
+    }
+
+    /// Whether the run reached the goal; the writer should skip expert demos that did not (a
+    /// policy's failed run is kept: its states are the ones DAgger needs labelled).
     pub fn success(&self) -> bool {
         self.result.success
     }

@@ -25,6 +25,7 @@
 
 mod baseline;
 mod config;
+pub mod dagger;
 mod demo;
 mod episode;
 pub mod eval;

@@ -66,29 +66,47 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &ProgressBar) -> Re
             skipped += 1;
             continue;
         }
-        for step in demo.steps(cfg) {
-            let record = Record {
-                episode: written,
-                step: step.index as u64,
-                instruction: step.instruction,
-                action: step.action,
-                done: Some(step.done),
-            };
-            writer.push(&record, &step.frame)?;
-        }
+        push_steps(&mut writer, written, &demo, cfg)?;
         written += 1;
         progress.inc(1);
         progress.set_message(format!("{} frames", writer.frames()));
     }
-    let summary = writer.finish()?;
-    let stats = ActionStats::compute(&Dataset::open(&summary.dir)?, Split::Train)?;
-    stats.save(&summary.dir)?;
-    crate::report::write_action_histograms(&stats, &summary.dir)?;
+    let written = writer.finish()?;
+    let stats = finish_with_stats(&written)?;
     Ok(SynthSummary {
-        written: summary,
+        written,
         skipped,
         stats,
     })
+}
+
+/// Writes `demo`'s steps as episode `episode`: its frames and the expert's labels.
+pub(super) fn push_steps(
+    writer: &mut DatasetWriter,
+    episode: u64,
+    demo: &ExpertDemo,
+    cfg: &SimConfig,
+) -> Result<()> {
+    for step in demo.steps(cfg) {
+        let record = Record {
+            episode,
+            step: step.index as u64,
+            instruction: step.instruction,
+            action: step.action,
+            done: Some(step.done),
+        };
+        writer.push(&record, &step.frame)?;
+    }
+    Ok(())
+}
+
+/// The train split's action statistics of a finished dataset, saved beside it with their
+/// histograms (the codec's ranges come from them).
+pub(super) fn finish_with_stats(written: &WriteSummary) -> Result<ActionStats> {
+    let stats = ActionStats::compute(&Dataset::open(&written.dir)?, Split::Train)?;
+    stats.save(&written.dir)?;
+    crate::report::write_action_histograms(&stats, &written.dir)?;
+    Ok(stats)
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@
 use super::{Drift, Report, WorstFrame};
 use crate::action::{Action, DIMS};
 use crate::policy::Decision;
-use crate::report::arrows::{self, Arrow, Scale};
+use crate::report::arrows::{self, Scale};
 use crate::report::{chart, write_chart, Axis, Card, Histogram, Page, Tone};
 use crate::{Error, Result};
 use std::fmt::Write;
@@ -221,7 +221,7 @@ fn worst_cards(dir: &Path, worst: &[WorstFrame]) -> Result<Vec<Card>> {
             .iter()
             .flat_map(|w| [&w.truth, &w.reference, &w.candidate]),
     );
-    let fmt = |a: &Action| format!("{:.3} m/s, {:.3} rad/s", a.linear_x, a.angular_z);
+    let fmt = arrows::describe;
     worst
         .iter()
         .map(|w| {
@@ -235,20 +235,7 @@ fn worst_cards(dir: &Path, worst: &[WorstFrame]) -> Result<Vec<Card>> {
                 .to_rgb8();
             let drawn = arrows::draw_actions(
                 &frame,
-                &[
-                    Arrow {
-                        action: w.truth,
-                        color: arrows::TRUTH,
-                    },
-                    Arrow {
-                        action: w.reference,
-                        color: arrows::REFERENCE,
-                    },
-                    Arrow {
-                        action: w.candidate,
-                        color: arrows::CANDIDATE,
-                    },
-                ],
+                &arrows::compared(w.truth, w.reference, w.candidate),
                 scale,
                 300,
             )?;
