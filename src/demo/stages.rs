@@ -1,8 +1,7 @@
 //! The demo's stages, in order. The making stages (scaffold, pretrain, synthesize, fine-tune,
 //! merge, a DAgger round and its fine-tune and merge as asked, an export per quant) need only
-//! the plan; the judging stages (a validate per quant,
-//! the closed loop, the bench) read the dataset the making stages wrote, so they are listed
-//! once it exists.
+//! the plan; the judging stages (a validate per quant, the closed loop, the bench) read the
+//! dataset the making stages wrote, so they are listed once it exists.
 
 use super::plan::{Plan, Round, DAGGER_RUN_S, DAGGER_SEED, SIM_SEED};
 use super::runner::Stage;
@@ -29,8 +28,8 @@ use std::path::{Path, PathBuf};
 pub(super) const QUANTS: [Quant; 3] = [Quant::F32, Quant::Q8_0, Quant::Q4KM];
 
 /// The closed loop's rows for the learned policies (the expert's is "expert").
-pub(super) const FP32_ROW: &str = "fp32 (candle)";
-pub(super) const Q4_ROW: &str = "q4_k_m (llama.cpp)";
+const FP32_ROW: &str = "fp32 (candle)";
+const Q4_ROW: &str = "q4_k_m (llama.cpp)";
 
 /// The judging stages: a validate per quant, the closed loop and the bench.
 pub(super) const JUDGING_STAGES: usize = QUANTS.len() + 2;
@@ -133,9 +132,10 @@ pub(super) fn making<'a>(
     ));
     for (k, round) in plan.rounds.iter().enumerate() {
         // The last round's stages keep the plain names (and paths) the rest of the demo reads.
-        let suffix = match k + 1 == plan.rounds.len() {
-            true => String::new(),
-            false => format!(" round {k}"),
+        let suffix = if k + 1 == plan.rounds.len() {
+            String::new()
+        } else {
+            format!(" round {k}")
         };
         if k > 0 {
             stages.push(dagger(plan, k, multi));
