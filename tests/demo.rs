@@ -48,6 +48,19 @@ fn every_lora_parameter_moved(out: &Path) {
     }
 }
 
+/// `litevla demo --quick --scaffold --out OUT EXTRA...`: the shared run's command.
+fn quick_scaffold(out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "demo",
+        "--quick",
+        "--scaffold",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend(extra);
+    litevla(&args)
+}
+
 /// The quick demo on the scaffold route, run once for this test binary: what it printed and
 /// its first `demo.json`. It runs in `$CARGO_TARGET_TMPDIR/demo-scaffold` (`home`) and is kept
 /// as `demo-scaffold.pristine` (`out`), which tests read and copy and nothing changes.
@@ -72,13 +85,7 @@ fn scaffold_demo() -> &'static Demo {
                 std::fs::remove_dir_all(d).unwrap();
             }
         }
-        let run = litevla(&[
-            "demo",
-            "--quick",
-            "--scaffold",
-            "--out",
-            home.to_str().unwrap(),
-        ]);
+        let run = quick_scaffold(&home, &[]);
         let (stdout, stderr) = (
             String::from_utf8_lossy(&run.stdout).into_owned(),
             String::from_utf8_lossy(&run.stderr).into_owned(),
@@ -253,17 +260,7 @@ fn quick_demo_runs_every_stage_and_reports_the_table() {
 fn a_dagger_round_fine_tunes_again_on_the_policys_runs_labelled_by_the_expert() {
     in_place(|out| {
         let first = json(&out.join("demo.json"));
-        let run = litevla(&[
-            "demo",
-            "--quick",
-            "--scaffold",
-            "--out",
-            out.to_str().unwrap(),
-            "--dagger-rounds",
-            "1",
-            "--dagger-runs",
-            "2",
-        ]);
+        let run = quick_scaffold(out, &["--dagger-rounds", "1", "--dagger-runs", "2"]);
         let stderr = String::from_utf8_lossy(&run.stderr);
         // The gate judges the new policy: a verdict either way, never a failure to run.
         assert!(matches!(run.status.code(), Some(0 | 1)), "{stderr}");
@@ -311,13 +308,7 @@ fn a_dagger_round_fine_tunes_again_on_the_policys_runs_labelled_by_the_expert() 
 #[test]
 fn an_unchanged_rerun_skips_every_stage() {
     in_place(|out| {
-        let again = litevla(&[
-            "demo",
-            "--quick",
-            "--scaffold",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        let again = quick_scaffold(out, &[]);
         assert!(again.status.success());
         let stderr = String::from_utf8_lossy(&again.stderr);
         assert!(
@@ -631,15 +622,7 @@ fn split_episodes(data: &Path, split: &str) -> Vec<u64> {
 
 /// Names of the stages a `demo --quick` re-run ran (not skipped), in order.
 fn rerun(out: &Path, extra: &[&str]) -> (Vec<String>, serde_json::Value) {
-    let mut args = vec![
-        "demo",
-        "--quick",
-        "--scaffold",
-        "--out",
-        out.to_str().unwrap(),
-    ];
-    args.extend(extra);
-    let run = litevla(&args);
+    let run = quick_scaffold(out, extra);
     assert!(
         run.status.success(),
         "{}",

@@ -377,21 +377,21 @@ impl Judging {
                 let mut rows = Vec::new();
                 sweep.run("expert", &mut ExpertPolicy::new(world), &sbar, &mut rows)?;
                 sweep.run(&constant_name, &mut constant, &sbar, &mut rows)?;
-                let mut fp32 = open_policy(&self.reference)?;
+                let fp32_runs = sweep.run(
+                    FP32_ROW,
+                    open_policy(&self.reference)?.as_mut(),
+                    &sbar,
+                    &mut rows,
+                )?;
                 let mut q4 = open_policy(&q4_spec(q4_text, q4_mmproj))?;
-                sweep.run(FP32_ROW, fp32.as_mut(), &sbar, &mut rows)?;
                 sweep.run(Q4_ROW, q4.as_mut(), &sbar, &mut rows)?;
                 sbar.finish_and_clear();
                 sweep.write(&sim_dir, &rows)?;
-                write_strip(
-                    &sim_dir,
-                    world,
-                    SIM_SEED,
-                    opts.sim_episodes,
-                    fp32.as_mut(),
-                    q4.as_mut(),
-                )
-                .map(|_| ())
+                // The strip shows one of the sweep's 0 ms runs (both sizes sweep 0 ms): no
+                // episode is driven again for it.
+                let at_0 = sweep.latencies.iter().position(|&l| l == Some(0));
+                let runs = at_0.map_or(&[][..], |i| &fp32_runs[i][..]);
+                write_strip(&sim_dir, world, SIM_SEED, runs, q4.as_mut()).map(|_| ())
             },
         ))
     }

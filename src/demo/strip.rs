@@ -1,18 +1,17 @@
-//! The front page's strip: the first held-out go-to episode driven by the FP32 policy, a few
-//! of its frames with the expert's command, FP32's answer and Q4_K_M's answer on the same frame
-//! drawn on them, so a reader sees what the policy saw and did.
+//! The front page's strip: the first held-out go-to episode of the closed loop's FP32 runs at
+//! 0 ms, a few of its frames with the expert's command, FP32's answer and Q4_K_M's answer on the
+//! same frame drawn on them, so a reader sees what the policy saw and did.
 
 use crate::action::Action;
 use crate::policy::Policy;
 use crate::report::arrows::{self, Scale};
 use crate::report::Card;
 use crate::sim::{
-    episode_seed, expert_command, run_episode, sample_episode, Latency, Renderer, SimConfig, Task,
+    episode_seed, expert_command, sample_episode, Renderer, RunResult, SimConfig, Task,
 };
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::time::Duration;
 
 /// Frames in the strip, evenly spaced over the episode.
 const FRAMES: usize = 6;
@@ -36,27 +35,22 @@ pub(super) struct Strip {
     pub frames: Vec<StripFrame>,
 }
 
-/// Drives the first go-to episode of `episodes` (seed `seed`) with `fp32` at zero latency and
-/// writes `strip.json` and `strip-NN.png` into `dir` (an empty strip when no episode is a
-/// go-to task).
+/// The first go-to episode of `runs` (FP32's closed-loop runs at 0 ms, episode i drawn from
+/// `episode_seed(seed, i)`): `strip.json` and `strip-NN.png` in `dir`, the frames FP32 answered
+/// with Q4_K_M's answer on each (an empty strip when no episode is a go-to task).
 pub(super) fn write_strip(
     dir: &Path,
     cfg: &SimConfig,
     seed: u64,
-    episodes: u64,
-    fp32: &mut dyn Policy,
+    runs: &[RunResult],
     q4: &mut dyn Policy,
 ) -> Result<Strip> {
-    let mut found = None;
-    for i in 0..episodes {
-        let spec = sample_episode(episode_seed(seed, i), cfg)?;
-        if matches!(spec.task, Task::GoTo(_)) {
-            found = Some((i, spec));
-            break;
-        }
-    }
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let Some((episode, spec)) = found else {
+    let Some((episode, run)) = runs
+        .iter()
+        .enumerate()
+        .find(|(_, r)| matches!(r.task, Task::GoTo(_)))
+    else {
         let empty = Strip {
             episode: None,
             instruction: String::new(),
@@ -65,7 +59,7 @@ pub(super) fn write_strip(
         };
         return save(dir, empty);
     };
-    let run = run_episode(&spec, cfg, fp32, Latency::Fixed(Duration::ZERO))?;
+    let spec = sample_episode(episode_seed(seed, episode as u64), cfg)?;
     let n = run.decisions.len();
     let mut picks: Vec<usize> = (0..FRAMES.min(n))
         .map(|j| j * (n - 1) / (FRAMES.min(n) - 1).max(1))
@@ -101,7 +95,7 @@ pub(super) fn write_strip(
         crate::fsutil::write_atomic(&dir.join(format!("strip-{j:02}.png")), &png)?;
     }
     let strip = Strip {
-        episode: Some(episode),
+        episode: Some(episode as u64),
         instruction: spec.instruction.clone(),
         success: run.success,
         frames: shots.into_iter().map(|(_, f)| f).collect(),

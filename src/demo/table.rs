@@ -27,6 +27,7 @@ pub(super) fn table(
             .find(|r| r.policy.starts_with(name) && r.latency_ms == Some(0))
             .map(|r| r.summary.clone())
     };
+    // `sim_success` stays in demo.json for its readers; `sim` holds the counts behind it.
     let success = |name: &str| at_0(name).map(|s| s.success_rate as f64);
     let mut out = vec![
         TableRow {
@@ -114,17 +115,16 @@ fn row_cells(r: &TableRow) -> Vec<String> {
         mae,
         opt(r.agreement_with_fp32, |a| format!("{:.1} %", 100.0 * a)),
         opt(r.gate, |g| if g { "pass".into() } else { "fail".into() }),
-        match (&r.sim, r.sim_success) {
-            (Some(s), _) => format!(
+        opt(r.sim.as_ref(), |s| {
+            format!(
                 "{:.0} % (go-to {}/{}, stop {}/{})",
                 100.0 * s.success_rate,
                 s.goto_successes,
                 s.goto_episodes,
                 s.successes - s.goto_successes,
                 s.episodes - s.goto_episodes
-            ),
-            (None, x) => opt(x, |x| format!("{:.0} %", 100.0 * x)),
-        },
+            )
+        }),
         opt(r.latency_ms, |x| format!("{x:.1} ms")),
         opt(r.bytes, |b| format!("{:.1} MB", b as f64 / 1e6)),
     ]
@@ -181,7 +181,7 @@ pub(super) struct Front {
 
 /// "FP32 reaches 28 of 30 goals (go-to 19 of 21, stop 9 of 9), Q4_K_M 27, the expert 30": the
 /// closed loop at 0 ms from the table's rows.
-pub(super) fn driving_sentence(m: &RunManifest) -> Option<String> {
+fn driving_sentence(m: &RunManifest) -> Option<String> {
     let sim = |prefix: &str| {
         m.table
             .iter()

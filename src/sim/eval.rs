@@ -3,7 +3,7 @@
 
 use super::config::SimConfig;
 use super::episode::{episode_seed, sample_episode};
-use super::runner::{run_episode, summarize, EvalSummary, Latency, SimPolicy};
+use super::runner::{run_episode, summarize, EvalSummary, Latency, RunResult, SimPolicy};
 use crate::report::{chart, Axis, LineChart, Marker, Page, Series, Tone};
 use crate::Result;
 use indicatif::ProgressBar;
@@ -28,7 +28,7 @@ impl SweepRow {
 }
 
 /// Runs `policy` on `episodes` seeded episodes (episode i uses `episode_seed(seed, i)`, the
-/// same worlds for every policy and latency).
+/// same worlds for every policy and latency); the runs in episode order.
 pub fn evaluate<P: SimPolicy + ?Sized>(
     policy: &mut P,
     cfg: &SimConfig,
@@ -36,14 +36,14 @@ pub fn evaluate<P: SimPolicy + ?Sized>(
     episodes: u64,
     latency: Latency,
     bar: &ProgressBar,
-) -> Result<EvalSummary> {
+) -> Result<Vec<RunResult>> {
     let mut results = Vec::with_capacity(episodes as usize);
     for i in 0..episodes {
         let spec = sample_episode(episode_seed(seed, i), cfg)?;
         results.push(run_episode(&spec, cfg, policy, latency)?);
         bar.inc(1);
     }
-    Ok(summarize(&results))
+    Ok(results)
 }
 
 /// One sweep: the same seeded worlds at each latency for every policy run through it.
@@ -56,20 +56,22 @@ pub struct Sweep<'a> {
 }
 
 impl Sweep<'_> {
-    /// Runs `policy` at every latency and appends one row per latency.
+    /// Runs `policy` at every latency and appends one row per latency; returns the runs, one
+    /// list per latency in `latencies` order.
     pub fn run<P: SimPolicy + ?Sized>(
         &self,
         name: &str,
         policy: &mut P,
         bar: &ProgressBar,
         rows: &mut Vec<SweepRow>,
-    ) -> Result<()> {
+    ) -> Result<Vec<Vec<RunResult>>> {
+        let mut runs = Vec::with_capacity(self.latencies.len());
         for &ms in &self.latencies {
             bar.set_message(format!(
                 "{name} @ {}",
                 ms.map_or("measured".into(), |m| format!("{m} ms"))
             ));
-            let summary = evaluate(
+            let results = evaluate(
                 policy,
                 self.cfg,
                 self.seed,
@@ -80,10 +82,11 @@ impl Sweep<'_> {
             rows.push(SweepRow {
                 policy: name.into(),
                 latency_ms: ms,
-                summary,
+                summary: summarize(&results),
             });
+            runs.push(results);
         }
-        Ok(())
+        Ok(runs)
     }
 
     /// `sim.json`, `sim.md`, `sim.html` and the success-against-latency chart (SVG + PNG) in
